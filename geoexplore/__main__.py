@@ -1,0 +1,5 @@
+import sys
+
+from geoexplore.cli.main import main
+
+sys.exit(main())
