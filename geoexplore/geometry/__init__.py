@@ -7,6 +7,7 @@ from geoexplore.geometry.association import (
     associate_nearest,
 )
 from geoexplore.geometry.camera import ARDRONE_FRONT, EUROC_CAM0, PinholeCamera
+from geoexplore.geometry.cuboid import Cuboid
 from geoexplore.geometry.sim3 import Sim3
 from geoexplore.geometry.trajectory import Trajectory
 from geoexplore.geometry.transforms import (
@@ -25,6 +26,7 @@ __all__ = [
     "ARDRONE_FRONT",
     "EUROC_CAM0",
     "Association",
+    "Cuboid",
     "PinholeCamera",
     "Sim3",
     "Trajectory",

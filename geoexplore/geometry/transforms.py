@@ -123,3 +123,8 @@ def skew(v) -> np.ndarray:
     """Skew-symmetric (3, 3) matrix of a 3-vector: ``skew(a) @ b == cross(a, b)``."""
     x, y, z = np.asarray(v, dtype=np.float64)
     return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+
+
+# The front camera on the drone: body x forward, y left, z up; camera x right, y down, z forward.
+R_BODY_CAM = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+T_BODY_CAM = make_T(R_BODY_CAM, np.zeros(3))
