@@ -10,7 +10,6 @@ Conventions
 """
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from geoexplore.errors import GeometryError
 
@@ -73,19 +72,61 @@ def to_Rt(T) -> tuple[np.ndarray, np.ndarray]:
 def quat_xyzw_to_matrix(q) -> np.ndarray:
     """Quaternion(s) (…, 4) in x, y, z, w order to rotation matrices (…, 3, 3).
 
-    Non-unit quaternions are normalised; a zero quaternion raises.
+    Non-unit quaternions are normalised; a zero quaternion raises. Pure numpy:
+    importing scipy.spatial costs a third of a second at start-up, which the
+    ``evaluate`` command's wall time cannot afford.
     """
     q = np.asarray(q, dtype=np.float64)
+    if q.shape[-1] != 4:
+        raise GeometryError(f"quaternion must have 4 components, got shape {q.shape}")
     norms = np.linalg.norm(q, axis=-1)
     if np.any(norms < 1e-12) or not np.isfinite(q).all():
         raise GeometryError("quaternion has zero norm or non-finite values")
-    return Rotation.from_quat(q.reshape(-1, 4)).as_matrix().reshape(q.shape[:-1] + (3, 3))
+    x, y, z, w = np.moveaxis(q / norms[..., None], -1, 0)
+    R = np.empty(q.shape[:-1] + (3, 3))
+    R[..., 0, 0] = 1 - 2 * (y * y + z * z)
+    R[..., 0, 1] = 2 * (x * y - z * w)
+    R[..., 0, 2] = 2 * (x * z + y * w)
+    R[..., 1, 0] = 2 * (x * y + z * w)
+    R[..., 1, 1] = 1 - 2 * (x * x + z * z)
+    R[..., 1, 2] = 2 * (y * z - x * w)
+    R[..., 2, 0] = 2 * (x * z - y * w)
+    R[..., 2, 1] = 2 * (y * z + x * w)
+    R[..., 2, 2] = 1 - 2 * (x * x + y * y)
+    return R
 
 
 def matrix_to_quat_xyzw(R) -> np.ndarray:
-    """Rotation matrices (…, 3, 3) to unit quaternions (…, 4), x, y, z, w, with w >= 0."""
+    """Rotation matrices (…, 3, 3) to unit quaternions (…, 4), x, y, z, w, with w >= 0.
+
+    Shepperd's method: branch on the largest of w², x², y², z² for stability.
+    """
     R = np.asarray(R, dtype=np.float64)
-    q = Rotation.from_matrix(R.reshape(-1, 3, 3)).as_quat()
+    if R.shape[-2:] != (3, 3):
+        raise GeometryError(f"R must be (..., 3, 3), got {R.shape}")
+    M = R.reshape(-1, 3, 3)
+    tr = M[:, 0, 0] + M[:, 1, 1] + M[:, 2, 2]
+    diag = np.stack([M[:, 0, 0], M[:, 1, 1], M[:, 2, 2], tr], axis=1)
+    k = np.argmax(diag, axis=1)
+    q = np.empty((M.shape[0], 4))
+    # case w largest
+    i = k == 3
+    s = np.sqrt(1.0 + tr[i]) * 2
+    q[i] = np.stack([(M[i, 2, 1] - M[i, 1, 2]) / s, (M[i, 0, 2] - M[i, 2, 0]) / s,
+                     (M[i, 1, 0] - M[i, 0, 1]) / s, 0.25 * s], axis=1)
+    i = k == 0
+    s = np.sqrt(1.0 + M[i, 0, 0] - M[i, 1, 1] - M[i, 2, 2]) * 2
+    q[i] = np.stack([0.25 * s, (M[i, 0, 1] + M[i, 1, 0]) / s, (M[i, 0, 2] + M[i, 2, 0]) / s,
+                     (M[i, 2, 1] - M[i, 1, 2]) / s], axis=1)
+    i = k == 1
+    s = np.sqrt(1.0 + M[i, 1, 1] - M[i, 0, 0] - M[i, 2, 2]) * 2
+    q[i] = np.stack([(M[i, 0, 1] + M[i, 1, 0]) / s, 0.25 * s, (M[i, 1, 2] + M[i, 2, 1]) / s,
+                     (M[i, 0, 2] - M[i, 2, 0]) / s], axis=1)
+    i = k == 2
+    s = np.sqrt(1.0 + M[i, 2, 2] - M[i, 0, 0] - M[i, 1, 1]) * 2
+    q[i] = np.stack([(M[i, 0, 2] + M[i, 2, 0]) / s, (M[i, 1, 2] + M[i, 2, 1]) / s, 0.25 * s,
+                     (M[i, 1, 0] - M[i, 0, 1]) / s], axis=1)
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
     q[q[:, 3] < 0] *= -1.0  # one canonical sign, so round trips compare exactly
     return q.reshape(R.shape[:-2] + (4,))
 
@@ -108,9 +149,15 @@ def poses_from_tum(positions_xyz, orientations_quat_xyzw) -> np.ndarray:
 
 
 def rotation_angle(R) -> np.ndarray:
-    """Angle (radians) of rotation matrix/matrices (…, 3, 3), robust near 0 and pi."""
+    """Angle (radians) of rotation matrix/matrices (…, 3, 3), robust near 0 and pi.
+
+    ``atan2(|vee(R - R^T)| / 2, (tr R - 1) / 2)`` keeps full precision at small
+    angles, where ``arccos`` of the trace loses half the digits.
+    """
     R = np.asarray(R, dtype=np.float64)
-    return np.linalg.norm(Rotation.from_matrix(R.reshape(-1, 3, 3)).as_rotvec(), axis=-1).reshape(R.shape[:-2])
+    v = np.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], axis=-1)
+    tr = R[..., 0, 0] + R[..., 1, 1] + R[..., 2, 2]
+    return np.arctan2(0.5 * np.linalg.norm(v, axis=-1), 0.5 * (tr - 1.0))
 
 
 def yaw_matrix(yaw: float) -> np.ndarray:

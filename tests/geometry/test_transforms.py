@@ -84,3 +84,19 @@ def test_rotation_angle_and_camera_mount():
     assert np.allclose(R_bc @ [0, 0, 1], [1, 0, 0])
     assert np.allclose(R_bc @ [1, 0, 0], [0, -1, 0])
     assert np.allclose(R_bc @ [0, 1, 0], [0, 0, -1])
+
+
+def test_quaternion_conversions_agree_with_scipy_including_half_turns():
+    rng = np.random.default_rng(7)
+    rots = Rotation.random(500, random_state=7)
+    half_turns = Rotation.from_rotvec(rng.normal(size=(50, 3)) * 0 + np.pi * np.eye(3)[rng.integers(0, 3, 50)])
+    for r in (rots, half_turns):
+        q_ref = r.as_quat()
+        q_ref[q_ref[:, 3] < 0] *= -1
+        R = r.as_matrix()
+        assert np.allclose(quat_xyzw_to_matrix(r.as_quat()), R, atol=1e-12)
+        q = matrix_to_quat_xyzw(R)
+        assert np.allclose(quat_xyzw_to_matrix(q), R, atol=1e-12)
+        assert np.allclose(rotation_angle(R), r.magnitude(), atol=1e-9)
+    assert np.allclose(matrix_to_quat_xyzw(rots.as_matrix()), np.where(
+        rots.as_quat()[:, 3:] < 0, -rots.as_quat(), rots.as_quat()), atol=1e-12)
