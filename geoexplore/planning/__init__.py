@@ -1,1 +1,27 @@
-"""geoexplore.planning"""
+"""geoexplore.planning: collision checking (fcl), OMPL RRT*, frontier goal selection, path following, reward.
+
+Names are loaded on first use (``from geoexplore.planning import make_planner``), so importing
+the package stays cheap: fcl, numba and OMPL load only with the modules that need them.
+"""
+
+import importlib
+
+_EXPORTS = {
+    "PlannerSnapshot": "snapshot", "Path": "snapshot", "PlanFailure": "snapshot", "TrackingStatus": "snapshot",
+    "CollisionChecker": "collision", "CollisionConfig": "collision",
+    "RRTStarConfig": "rrt_star", "plan_path": "rrt_star",
+    "Planner": "policies", "PolicyConfig": "policies", "make_planner": "policies",
+    "register_planner": "policies", "available_planners": "policies", "FrontierPlanner": "policies",
+    "GainPlanner": "policies", "NearestPlanner": "policies", "RandomWalkPlanner": "policies",
+    "PathFollower": "follower", "FollowerConfig": "follower", "FollowerMode": "follower",
+    "RewardTracker": "reward", "RewardConfig": "reward", "step_reward": "reward",
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name):
+    mod = _EXPORTS.get(name)
+    if mod is None:
+        raise AttributeError(f"module 'geoexplore.planning' has no attribute {name!r}")
+    return getattr(importlib.import_module(f"geoexplore.planning.{mod}"), name)

@@ -1,0 +1,110 @@
+"""Exploration benchmark: oracle coverage per world, realtime factor, ``gain`` vs ``nearest`` time to 90 %.
+
+Run: python benchmarks/bench_explore.py [--worlds room testworld] [--seeds 0 1 2] [--max-time room=150 ...]
+     [--policies gain nearest] [--json out.json]
+
+Every (world, seed) runs with each policy on the same world and seed in oracle mode (the planner
+judged alone). Prints one Markdown table per world and a summary with the ratio
+t90(nearest) / t90(gain) (FUEL reports 4-6x over classic frontier exploration). The machine is
+shared while this runs, so wall-clock figures (realtime factor) are pessimistic.
+"""
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import sys
+import time
+
+DEFAULT_MAX_TIME = {"room": 150.0, "maze": 300.0, "testworld": 900.0}
+
+
+def machine() -> str:
+    cpu = platform.processor() or "?"
+    try:
+        with open("/proc/cpuinfo") as fh:
+            for line in fh:
+                if line.startswith("model name"):
+                    cpu = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    return f"{cpu}, {os.cpu_count()} cores, Python {platform.python_version()}"
+
+
+def run_one(world, policy, seed, max_time):
+    from geoexplore.explore import ExploreConfig, run_exploration
+
+    t0 = time.perf_counter()
+    rep = run_exploration(ExploreConfig(world=world, mode="oracle", policy=policy, seed=seed, max_time_s=max_time))
+    d = rep.data
+    return {"world": world, "policy": policy, "seed": seed, "coverage": d["coverage"],
+            "surface_coverage": d["surface_coverage"], "collisions": d["collisions"],
+            "t90": d["time_to_coverage_s"]["0.9"], "t95": d["time_to_coverage_s"]["0.95"],
+            "sim_time_s": d["sim_time_s"], "wall_s": time.perf_counter() - t0, "rtf": d["realtime_factor"],
+            "path_length_m": d["path_length_m"], "terminated": d["terminated"], "replan_ms": d["replan_ms_median"]}
+
+
+def fmt(v, spec=".1f", none="—"):
+    return none if v is None else format(v, spec)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--worlds", nargs="+", default=["room", "testworld"])
+    ap.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
+    ap.add_argument("--policies", nargs="+", default=["gain", "nearest"])
+    ap.add_argument("--max-time", nargs="*", default=[], help="WORLD=SECONDS overrides")
+    ap.add_argument("--json", default=None, help="also write the rows as JSON")
+    args = ap.parse_args(argv)
+    limits = dict(DEFAULT_MAX_TIME)
+    for kv in args.max_time:
+        k, v = kv.split("=")
+        limits[k] = float(v)
+    rows = []
+    for world in args.worlds:
+        for seed in args.seeds:
+            for policy in args.policies:
+                r = run_one(world, policy, seed, limits.get(world, 300.0))
+                rows.append(r)
+                print(f"# {world} {policy} seed {seed}: coverage {r['coverage']:.3f}, t90 {fmt(r['t90'])} s, "
+                      f"collisions {r['collisions']}, rtf {fmt(r['rtf'], '.2f')}", file=sys.stderr, flush=True)
+    print(f"Machine: {machine()} (shared with other jobs while measuring: wall-clock figures are pessimistic)\n")
+    for world in args.worlds:
+        print(f"### {world} (oracle mode, max {limits.get(world, 300.0):g} sim s)\n")
+        print("| policy | seed | coverage | surface | collisions | t90 [s] | t95 [s] | path [m] | realtime x | "
+              "replan ms | end |")
+        print("|---|---|---|---|---|---|---|---|---|---|---|")
+        for r in rows:
+            if r["world"] == world:
+                print(f"| {r['policy']} | {r['seed']} | {100 * r['coverage']:.1f} % | {100 * r['surface_coverage']:.1f} % "
+                      f"| {r['collisions']} | {fmt(r['t90'])} | {fmt(r['t95'])} | {r['path_length_m']:.1f} "
+                      f"| {fmt(r['rtf'], '.2f')} | {fmt(r['replan_ms'], '.0f')} | {r['terminated']} |")
+        print()
+    if "gain" in args.policies and "nearest" in args.policies:
+        print("### gain vs nearest: time to 90 % coverage (same world and seed)\n")
+        print("| world | seed | t90 gain [s] | t90 nearest [s] | nearest / gain |")
+        print("|---|---|---|---|---|")
+        for world in args.worlds:
+            ratios = []
+            for seed in args.seeds:
+                g = next(r for r in rows if r["world"] == world and r["seed"] == seed and r["policy"] == "gain")
+                n = next(r for r in rows if r["world"] == world and r["seed"] == seed and r["policy"] == "nearest")
+                tn = n["t90"] if n["t90"] is not None else n["sim_time_s"]  # never reached: at least the budget
+                ratio = tn / g["t90"] if g["t90"] else None
+                if ratio is not None:
+                    ratios.append(ratio)
+                mark = "" if n["t90"] is not None else " (nearest never reached 90 %: >=)"
+                print(f"| {world} | {seed} | {fmt(g['t90'])} | {fmt(n['t90'])} | {fmt(ratio, '.2f')}{mark} |")
+            if ratios:
+                print(f"| {world} | median | | | {statistics.median(ratios):.2f} |")
+        print()
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump(rows, fh, indent=1)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,200 @@
+"""Replanning time: frontier update + goal selection + RRT* + simplification, per scan.
+
+An exploration is replayed on synthetic box worlds with depth-camera scans (the oracle mode's
+sensor): after every scan the frontier tracker is updated and the planner chooses a new goal
+from scratch (its current path is dropped, so every call is a full replan, the pessimistic
+case), then the drone is moved up to 1.5 m along the new path. Two worlds:
+
+* room: 8 x 8 x 4 m at 0.1 m (320 k voxels of Ω), boxes inside;
+* testworld-sized: Ω = 60 x 60 x 15 m at 0.1 m (54 M voxels of Ω), houses on the ground.
+
+FUEL reports 24 ms per replan (Zhou et al. 2021, C++); the target here is a median <= 50 ms.
+Run: ``python benchmarks/bench_replan.py [--steps N] [--quick]``.
+"""
+
+import argparse
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from geoexplore.geometry.cuboid import Cuboid  # noqa: E402
+from geoexplore.geometry.transforms import T_BODY_CAM  # noqa: E402
+from geoexplore.mapping.frontiers import FrontierTracker  # noqa: E402
+from geoexplore.mapping.occupancy import OccupancyMap  # noqa: E402
+from geoexplore.mapping.synthetic import BoxRoom, depth_scan, random_room  # noqa: E402
+from geoexplore.planning.policies import PolicyConfig, make_planner  # noqa: E402
+from geoexplore.planning.snapshot import PlannerSnapshot  # noqa: E402
+
+
+def cpu_model() -> str:
+    try:
+        for line in open("/proc/cpuinfo"):
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
+def pose(p, yaw):
+    c, s = np.cos(yaw), np.sin(yaw)
+    T = np.eye(4)
+    T[:3, :3] = [[c, -s, 0], [s, c, 0], [0, 0, 1]]
+    T[:3, 3] = p
+    return T
+
+
+def testworld_like(rng) -> BoxRoom:
+    """Ω = [-30, 30]² x [0, 15] with 14 'houses' (4-8 m boxes) and 20 'trees' (thin tall boxes)."""
+    boxes = []
+    for _ in range(14):
+        c = rng.uniform(-25, 25, 2)
+        e = rng.uniform(4, 8, 2)
+        boxes.append(((c[0] - e[0] / 2, c[1] - e[1] / 2, 0.0), (c[0] + e[0] / 2, c[1] + e[1] / 2, rng.uniform(4, 8))))
+    for _ in range(20):
+        c = rng.uniform(-28, 28, 2)
+        boxes.append(((c[0] - 0.3, c[1] - 0.3, 0.0), (c[0] + 0.3, c[1] + 0.3, rng.uniform(3, 7))))
+    return BoxRoom(np.array([-30.0, -30.0, 0.0]), np.array([30.0, 30.0, 15.0]), np.array(boxes))
+
+
+def free_start(world: BoxRoom, p):
+    p = np.asarray(p, float)
+    for b in world.boxes:
+        if np.all(p > b[0] - 1.0) and np.all(p < b[1] + 1.0):
+            return None
+    return p
+
+
+def run(world: BoxRoom, omega: Cuboid, start, policy: str, steps: int, n_points: int, seed: int):
+    rng = np.random.default_rng(seed)
+    m = OccupancyMap(0.1, omega)
+    ft = FrontierTracker()
+    planner = make_planner(policy, PolicyConfig(seed=seed))
+    p, yaw = np.asarray(start, float), 0.0
+    rows = []
+    for k in range(steps):
+        T_wb = pose(p, yaw)
+        T_wc = T_wb @ T_BODY_CAM
+        pts = depth_scan(world, T_wc, n_points, rng)
+        m.insert_scan(pts, T_wc[:3, 3], max_range=10.0)
+        t0 = time.perf_counter()
+        ft.update(m)
+        frontiers = ft.frontiers  # viewpoints of new clusters are computed on this access
+        t1 = time.perf_counter()
+        snap = PlannerSnapshot(float(k), T_wb, m.snapshot(), omega, frontiers=frontiers, map_version=m.scan_count)
+        planner.current = None  # force a full replan: goal selection + RRT* every time
+        result = planner.plan(snap)
+        t2 = time.perf_counter()
+        rows.append((t1 - t0, t2 - t1, t2 - t0, bool(result), (result.info.get("method") if result else None)))
+        if not result:
+            yaw += 0.6  # look elsewhere (a stuck planner in a real loop would end the run)
+            continue
+        W = result.densified(0.1)
+        i = min(len(W) - 1, 15)  # fly up to 1.5 m along the path
+        p = W[i]
+        seg = W[min(i, len(W) - 1)] - W[max(i - 1, 0)]
+        if i == len(W) - 1:
+            yaw = float(result.yaws[-1])
+        elif np.hypot(seg[0], seg[1]) > 1e-6:
+            yaw = float(np.arctan2(seg[1], seg[0]))
+    return np.array([r[:3] for r in rows]), [r[3] for r in rows], [r[4] for r in rows], m
+
+
+def summarise(name, policy, t, ok, methods):
+    ms = 1000 * t
+    n_rrt = sum(1 for x in methods if x == "rrt*")
+    return (f"| {name} | {policy} | {len(t)} | {np.mean(ok):.0%} | {n_rrt} | {np.median(ms[:, 0]):.1f} | "
+            f"{np.median(ms[:, 1]):.1f} | **{np.median(ms[:, 2]):.1f}** | {np.percentile(ms[:, 2], 90):.1f} | "
+            f"{ms[:, 2].max():.1f} | {np.median(ms[:, 2]) / 24.0:.2f} |")
+
+
+def bench_queries(world: BoxRoom, omega: Cuboid, start, n=2000):
+    """Collision query costs on the room after a short exploration (µs per call)."""
+    from geoexplore.planning.collision import CollisionChecker, CollisionConfig
+
+    _, _, _, m = run(world, omega, start, "nearest", 12, 3000, seed=2)
+    snap = m.snapshot()
+    # occupied voxels only, so every query below reaches the near-obstacle grid and fcl where needed
+    c = CollisionChecker(omega, CollisionConfig(unknown_is_obstacle=False)).update(snap, start)
+    rng = np.random.default_rng(0)
+    P = rng.uniform(omega.lo_array + 0.3, omega.hi_array - 0.3, (n, 3))
+    D = rng.normal(size=(n, 3))
+    Q = np.clip(P + D / np.linalg.norm(D, axis=1, keepdims=True) * rng.uniform(0.5, 2.5, (n, 1)),
+                omega.lo_array + 0.3, omega.hi_array - 0.3)
+    dist = snap.distance_to_obstacle(P, max_distance=1.0)
+    near = np.flatnonzero((dist > 0.15) & (dist < 0.45))[:300]
+
+    def per_call(fn, args):
+        t = time.perf_counter()
+        for a in args:
+            fn(*a)
+        return 1e6 * (time.perf_counter() - t) / max(len(args), 1)
+
+    rows = [
+        ("is_state_valid, uniform in Ω", per_call(c.is_state_valid, [(p,) for p in P])),
+        ("is_state_valid, 0.15-0.45 m from an obstacle", per_call(c.is_state_valid, [(P[i],) for i in near])),
+        ("fcl sphere vs OcTree chunks alone, same points", per_call(c._hits_occupied, [(P[i],) for i in near])),
+        ("is_motion_valid, 0.5-2.5 m motions", per_call(c.is_motion_valid, list(zip(P, Q)))),
+        ("mapping distance_to_obstacle, 1 point (numba, for comparison)",
+         per_call(lambda p: snap.distance_to_obstacle(p[None], max_distance=0.3), [(p,) for p in P[:500]])),
+    ]
+    t = time.perf_counter()
+    CollisionChecker(omega).update(snap, start)
+    rows.append((f"CollisionChecker build from scratch ({m.count_occupied()} occupied voxels)",
+                 1e6 * (time.perf_counter() - t)))
+    return rows
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--steps", type=int, default=40)
+    ap.add_argument("--points", type=int, default=3000, help="depth points per scan")
+    ap.add_argument("--quick", action="store_true", help="10 steps per run")
+    args = ap.parse_args()
+    steps = 10 if args.quick else args.steps
+    rng = np.random.default_rng(7)
+    room = random_room(rng, size=(8.0, 8.0, 4.0), n_boxes=6)
+    room_omega = Cuboid((0.0, 0.0, 0.0), (8.0, 8.0, 4.0))
+    room_start = next(s for s in (free_start(room, rng.uniform((1.5, 1.5, 1.0), (6.5, 6.5, 2.0)))
+                                  for _ in range(1000)) if s is not None)
+    tw = testworld_like(np.random.default_rng(3))
+    tw_omega = Cuboid(tuple(tw.lo), tuple(tw.hi))
+    tw_start = next(s for s in (free_start(tw, (x, 0.0, 2.0)) for x in np.linspace(-20, 20, 41)) if s is not None)
+
+    # warm-up: numba caches and OMPL import, not part of any figure
+    run(room, room_omega, room_start, "gain", 3, 500, 1)
+
+    lines = []
+    for name, world, omega, start in (("room 8x8x4 m", room, room_omega, room_start),
+                                      ("testworld 60x60x15 m", tw, tw_omega, tw_start)):
+        for policy in ("gain", "nearest"):
+            t, ok, methods, m = run(world, omega, start, policy, steps, args.points, seed=1)
+            lines.append(summarise(name, policy, t, ok, methods))
+            print(f"  {name} {policy}: map {m.count_occupied()} occupied / {m.count_free()} free voxels",
+                  file=sys.stderr)
+
+    load = ", ".join(f"{v:.1f}" for v in os.getloadavg())
+    print(f"Machine: {cpu_model()}, {os.cpu_count()} logical CPUs, Python {platform.python_version()}; "
+          f"load average {load} at the end (shared with other jobs while measured: figures are pessimistic)\n")
+    print(f"Per scan: frontier update, then a full replan (goal selection + RRT* + simplification); "
+          f"{args.points} depth points per scan, 0.1 m voxels. FUEL (C++): 24 ms per replan.\n")
+    print("| world | policy | replans | found a path | RRT* runs* | frontier update ms (median) | "
+          "goal + RRT* ms (median) | **replan ms (median)** | p90 ms | max ms | median / FUEL's 24 ms |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    for line in lines:
+        print(line)
+    print("\n*RRT* runs: replans whose chosen path needed RRT* (the others were straight segments).")
+    print("\nCollision queries on the room map (µs per call):\n")
+    print("| query | µs |\n|---|---|")
+    for name, us in bench_queries(room, room_omega, room_start):
+        print(f"| {name} | {us:.1f} |")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,170 @@
+"""Benchmark geoexplore's monocular SLAM (and, if available, ORB-SLAM3 side by side).
+
+    python benchmarks/bench_slam.py [--seq SEQ_DIR ...] [--runs 3] [--downscale 1.0 0.75 0.5]
+                                    [--extractors orbslam opencv] [--peer-python VENV/bin/python]
+
+Without ``--seq`` it records the room orbit with ``geoexplore sim record`` into a
+temporary folder. Frames are preloaded into memory for both systems (as the
+ORB-SLAM3 runner in ../shared/tools/orbslam3_peer does), so FPS is tracking +
+mapping + loop closing, excluding initialisation and image loading. Prints
+Markdown tables (thesis Table 3 style) with the machine.
+"""
+
+import argparse
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def machine() -> str:
+    cpu = platform.processor() or ""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    try:
+        load = os.getloadavg()[0]
+    except OSError:
+        load = float("nan")
+    return f"{cpu}, {os.cpu_count()} cores, Python {platform.python_version()}, load average {load:.1f}"
+
+
+def record_room(out: Path, duration=None) -> Path:
+    cmd = [sys.executable, "-m", "geoexplore", "sim", "record", "--world", "room", "--trajectory", "orbit",
+           "--out", str(out)]
+    if duration:
+        cmd += ["--duration", str(duration)]
+    subprocess.run(cmd, check=True, stderr=subprocess.DEVNULL)
+    return out
+
+
+def run_geoexplore(seq, images, downscale, extractor, seed):
+    import cv2
+
+    from geoexplore.eval.ape import ape
+    from geoexplore.slam.config import OrbConfig, SlamConfig
+    from geoexplore.slam.system import Slam
+
+    cam = seq.camera if downscale == 1.0 else seq.camera.scaled(downscale)
+    if downscale != 1.0:
+        images = [cv2.resize(im, (cam.width, cam.height), interpolation=cv2.INTER_AREA) for im in images]
+    slam = Slam(cam, SlamConfig(orb=OrbConfig(method=extractor), seed=seed))
+    t_init = None
+    n_after = 0
+    states = []
+    for t, im in zip(seq.timestamps.tolist(), images):
+        t0 = time.perf_counter()
+        r = slam.track(im, t)
+        dt = time.perf_counter() - t0
+        states.append(r.state)
+        if t_init is not None:
+            n_after += 1
+            t_init += dt
+        elif r.state == "ok":
+            t_init = 0.0
+    fps = n_after / t_init if t_init else float("nan")
+    first = states.index("ok") if "ok" in states else len(states)
+    after = states[first + 1:]
+    tracked = float(np.mean([s in ("ok", "relocalized") for s in after])) if after else 0.0
+    traj = slam.trajectory()
+    try:
+        res = ape(seq.groundtruth_cam, traj, align="sim3", max_diff=0.02)
+        ate, path = res.stats.rmse, seq.groundtruth_cam.subset(res.matches.ref_index).path_length
+    except Exception as exc:  # noqa: BLE001 - a failed run is a row, not a crash
+        print(f"  evaluation failed: {exc}", file=sys.stderr)
+        ate, path = float("nan"), float("nan")
+    tm = slam.timings()[first + 1:]
+    stages = {}
+    for x in tm:
+        for k, v in x.stages.items():
+            stages[k] = stages.get(k, 0.0) + v
+    split = {k: v / max(len(tm), 1) for k, v in stages.items()}
+    split["total"] = float(np.mean([x.total for x in tm])) if tm else float("nan")
+    return {"fps": fps, "tracked": tracked, "ate": ate, "path": path, "split": split,
+            "keyframes": slam.stats()["keyframes"], "loops": slam.loops, "init_frame": first}
+
+
+def run_peer(peer_python, peer_dir, seq_dir, vocab, settings, out):
+    cmd = [peer_python, str(Path(peer_dir) / "run_orbslam.py"), "--seq", str(seq_dir), "--settings", str(settings),
+           "--vocab", str(vocab), "--out", str(out)]
+    subprocess.run(cmd, check=True)
+    import json
+
+    s = json.loads((Path(out) / "summary.json").read_text())
+    return {"fps": s.get("fps_tracked_part"), "tracked": s.get("frac_ok_after_init"),
+            "ate": (s.get("ape_final") or {}).get("rmse")}
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seq", nargs="*", default=[])
+    ap.add_argument("--runs", type=int, default=3)
+    ap.add_argument("--downscale", type=float, nargs="*", default=[1.0])
+    ap.add_argument("--extractors", nargs="*", default=["orbslam"])
+    ap.add_argument("--max-frames", type=int, default=None)
+    ap.add_argument("--peer-python", default=None, help="python of a venv with pyorbslam3 (see orbslam3_peer)")
+    ap.add_argument("--peer-dir", default=str(Path(__file__).resolve().parents[2] / "shared/tools/orbslam3_peer"))
+    ap.add_argument("--peer-vocab", default=None)
+    ap.add_argument("--peer-settings", default=None)
+    args = ap.parse_args(argv)
+
+    from geoexplore.io.sequences import open_sequence
+
+    seqs = [Path(s) for s in args.seq]
+    tmp = None
+    if not seqs:
+        tmp = tempfile.TemporaryDirectory()
+        seqs = [record_room(Path(tmp.name) / "room_orbit")]
+    print(f"Machine: {machine()} (shared with other jobs while measured: figures are pessimistic)\n")
+    print("| sequence | system | extractor | downscale | FPS (excl. init) | tracked after init | ATE RMSE (Sim3) "
+          "| ATE % of path | keyframes | loops |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    splits = []
+    for sd in seqs:
+        seq = open_sequence(sd)
+        n = len(seq) if args.max_frames is None else min(len(seq), args.max_frames)
+        images = [seq.image(i) for i in range(n)]
+        if n < len(seq):
+            from geoexplore.io.sequences import Sequence
+
+            seq = Sequence(seq.name, seq.camera, seq.T_body_cam, seq.timestamps[:n], seq.image_paths[:n],
+                           seq.groundtruth, seq.groundtruth_frame, seq.rate_hz, root=seq.root)
+        for ex in args.extractors:
+            for ds in args.downscale:
+                rows = [run_geoexplore(seq, images, ds, ex, seed) for seed in range(args.runs)]
+                med = {k: float(np.median([r[k] for r in rows])) for k in ("fps", "tracked", "ate", "path",
+                                                                          "keyframes", "loops")}
+                print(f"| {seq.name} | geoexplore | {ex} | {ds} | {med['fps']:.1f} | {100 * med['tracked']:.1f} % "
+                      f"| {100 * med['ate']:.2f} cm | {100 * med['ate'] / med['path']:.2f} % | {med['keyframes']:.0f} "
+                      f"| {med['loops']:.0f} |", flush=True)
+                splits.append((seq.name, ex, ds, rows[0]["split"]))
+        if args.peer_python and args.peer_vocab and args.peer_settings:
+            rows = [run_peer(args.peer_python, args.peer_dir, sd, args.peer_vocab, args.peer_settings,
+                             Path(tempfile.mkdtemp()) / "peer") for _ in range(args.runs)]
+            med = {k: float(np.median([r[k] for r in rows])) for k in ("fps", "tracked", "ate")}
+            print(f"| {seq.name} | ORB-SLAM3 | - | 1.0 | {med['fps']:.1f} | {100 * med['tracked']:.1f} % "
+                  f"| {100 * med['ate']:.2f} cm | | | |")
+        else:
+            print(f"| {seq.name} | ORB-SLAM3 | - | 1.0 | not run (no --peer-python); the peer's README reports "
+                  "87 FPS at 640x360, 99.6 % tracked, 1.4 cm on a 30 m loop | | | | | |")
+    print("\nPer-stage time per frame after initialisation, ms (first run):\n")
+    keys = ["extraction", "matching", "pose_optimization", "local_ba", "mapping", "loop_closing", "total"]
+    print("| sequence | extractor | downscale | " + " | ".join(keys) + " |")
+    print("|---|---|---|" + "---|" * len(keys))
+    for name, ex, ds, sp in splits:
+        print(f"| {name} | {ex} | {ds} | " + " | ".join(f"{sp.get(k, 0.0):.1f}" for k in keys) + " |")
+    if tmp is not None:
+        tmp.cleanup()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,151 @@
+"""``geoexplore slam``: run the monocular ORB SLAM over a EuRoC ASL or TUM sequence.
+
+::
+
+    geoexplore slam SEQUENCE_DIR --out DIR [--downscale F] [--max-frames N] [--seed S] [--evaluate]
+
+Writes ``trajectory.txt`` and ``keyframes.txt`` (TUM, camera poses in the SLAM frame),
+``map.ply``, ``timing.csv`` and ``stats.json`` atomically into ``DIR``. Cheap to import:
+the library is imported inside :func:`run`.
+"""
+
+import json
+import sys
+
+
+def add_parser(sub):
+    p = sub.add_parser(
+        "slam",
+        help="run monocular ORB SLAM over an image sequence",
+        description="Monocular ORB SLAM (ORB-SLAM2-style front end, GTSAM back end) over a EuRoC ASL or TUM RGB-D "
+                    "sequence (auto-detected). Writes trajectory.txt, keyframes.txt (TUM, camera poses in the SLAM "
+                    "frame), map.ply, timing.csv and stats.json.",
+    )
+    p.add_argument("sequence", metavar="SEQUENCE_DIR", help="EuRoC ASL folder (with mav0/) or TUM folder (rgb.txt)")
+    p.add_argument("--out", required=True, metavar="DIR", help="output directory (written atomically)")
+    p.add_argument("--overwrite", action="store_true", help="replace DIR if it exists")
+    p.add_argument("--downscale", type=float, default=1.0, metavar="F", help="resize images by F (e.g. 0.5)")
+    p.add_argument("--max-frames", type=int, default=None, metavar="N", help="use only the first N frames")
+    p.add_argument("--seed", type=int, default=0, metavar="S", help="seeds every RANSAC (default 0)")
+    p.add_argument("--features", type=int, default=1000, metavar="N", help="ORB features per frame (default 1000)")
+    p.add_argument("--extractor", choices=["orbslam", "opencv"], default="orbslam",
+                   help="ORB-SLAM-style extractor (default) or plain cv2.ORB_create")
+    p.add_argument("--no-local-ba", action="store_true", help="disable local bundle adjustment")
+    p.add_argument("--evaluate", action="store_true",
+                   help="ATE after Sim(3) against the sequence's ground truth (+ cloud accuracy with gt_cloud.ply)")
+    p.add_argument("--skip-missing", action="store_true", help="drop listed images that are missing on disk")
+    p.add_argument("--camera", default="cam0", help="EuRoC camera folder (default cam0)")
+    p.set_defaults(run=run)
+
+
+def _progress_bar(total_hint=None):
+    if not sys.stderr.isatty():
+        return None, None
+    from tqdm import tqdm
+
+    bar = tqdm(total=total_hint, unit="frame", file=sys.stderr, dynamic_ncols=True)
+
+    def progress(done, total):
+        bar.total = total
+        bar.n = done
+        bar.refresh()
+
+    return bar, progress
+
+
+def _timing_csv(run) -> str:
+    lines = ["frame,timestamp,ms,state,keyframe,extraction,matching,pose_optimization,local_ba,mapping,loop_closing"]
+    for i, (t, r) in enumerate(zip(run.timings, run.results)):
+        st = t.stages
+        lines.append(f"{i},{r.timestamp!r},{t.total:.3f},{r.state},{int(r.is_keyframe)},"
+                     + ",".join(f"{st.get(k, 0.0):.3f}" for k in ("extraction", "matching", "pose_optimization",
+                                                                  "local_ba", "mapping", "loop_closing")))
+    return "\n".join(lines) + "\n"
+
+
+def _evaluate(seq, run, seq_dir):
+    from pathlib import Path
+
+    from geoexplore.errors import EvaluationError
+    from geoexplore.eval.ape import ape
+    from geoexplore.eval.cloud import cloud_accuracy
+    from geoexplore.io.ply import read_ply
+
+    gt = seq.groundtruth_cam  # EuRoC: T_world_body @ T_body_cam; TUM: already the camera
+    if gt is None:
+        raise EvaluationError(f"{seq_dir}: --evaluate needs ground truth, the sequence has none")
+    if len(run.trajectory) < 3:
+        raise EvaluationError(f"{seq_dir}: only {len(run.trajectory)} tracked frames; nothing to evaluate")
+    res = ape(gt, run.trajectory, align="sim3", max_diff=0.02, ref_name="ground truth", est_name="trajectory.txt")
+    out = {"ate": res.as_dict(), "path_length_m": float(gt.subset(res.matches.ref_index).path_length)}
+    out["ate_rmse_percent_of_path"] = 100.0 * res.stats.rmse / max(out["path_length_m"], 1e-12)
+    gt_cloud = Path(seq_dir) / "gt_cloud.ply"
+    if not gt_cloud.is_file() and seq.root is not None:
+        gt_cloud = Path(seq.root) / "gt_cloud.ply"
+    if gt_cloud.is_file() and len(run.map_points):
+        acc = cloud_accuracy(run.map_points, read_ply(gt_cloud), alignment=res.alignment)
+        out["cloud"] = acc.as_dict()
+    return out
+
+
+def run(args) -> int:
+    import dataclasses
+    import logging
+
+    from geoexplore.errors import InputFormatError, SlamError
+    from geoexplore.io.atomic import atomic_directory, atomic_write_text
+    from geoexplore.io.ply import write_ply
+    from geoexplore.io.sequences import open_sequence
+    from geoexplore.io.trajectory_files import write_tum
+    from geoexplore.slam.config import OrbConfig, SlamConfig
+    from geoexplore.slam.system import run_sequence
+
+    log = logging.getLogger("geoexplore.cli.slam")
+    if args.max_frames is not None and args.max_frames < 2:
+        raise SlamError(f"--max-frames must be >= 2, got {args.max_frames}")
+    if not args.downscale > 0 or args.downscale > 4:
+        raise SlamError(f"--downscale must be in (0, 4], got {args.downscale}")
+    try:
+        seq = open_sequence(args.sequence, skip_missing=args.skip_missing, camera=args.camera)
+    except InputFormatError as exc:
+        msg = str(exc)
+        if "missing" in msg and not args.skip_missing:
+            msg = msg.replace("pass skip_missing=True to drop them", "pass --skip-missing to drop them")
+        raise InputFormatError(msg) from exc
+    if seq.missing_images():
+        log.warning("%s: skipped %d listed but missing images", args.sequence, len(seq.missing_images()))
+    config = SlamConfig(orb=OrbConfig(n_features=args.features, method=args.extractor), seed=args.seed,
+                        local_ba=not args.no_local_ba)
+    bar, progress = _progress_bar()
+    try:
+        result = run_sequence(seq, config, downscale=args.downscale, max_frames=args.max_frames, progress=progress)
+    finally:
+        if bar is not None:
+            bar.close()
+    stats = dict(result.stats)
+    stats["sequence"] = str(args.sequence)
+    stats["missing_images"] = len(seq.missing_images())
+    stats["config"] = dataclasses.asdict(config)
+    evaluation = _evaluate(seq, result, args.sequence) if args.evaluate else None
+    with atomic_directory(args.out, overwrite=args.overwrite) as tmp:
+        header = "# SLAM-frame camera poses T_world_cam (world = first keyframe's camera): t tx ty tz qx qy qz qw"
+        write_tum(tmp / "trajectory.txt", result.trajectory, header=header)
+        write_tum(tmp / "keyframes.txt", result.keyframes, header=header)
+        write_ply(tmp / "map.ply", result.map_points)
+        atomic_write_text(tmp / "timing.csv", _timing_csv(result))
+        atomic_write_text(tmp / "stats.json", json.dumps(stats, indent=2, default=float) + "\n")
+        if evaluation is not None:
+            atomic_write_text(tmp / "evaluation.json", json.dumps(evaluation, indent=2, default=float) + "\n")
+    fps = stats.get("fps_excl_init")
+    fps_txt = f"{fps:.1f}" if fps else "n/a"
+    print(f"{stats['frames']} frames: {stats['tracked']} tracked, {stats['lost']} lost, "
+          f"{stats['keyframes']} keyframes, {stats['map_points']} map points, {stats['maps']} map(s); "
+          f"{fps_txt} FPS excluding initialisation -> {args.out}")
+    if evaluation is not None:
+        a = evaluation["ate"]["ape"]
+        line = f"ATE (Sim3) RMSE {a['rmse']:.4f} m over {a['n_matched']} poses " \
+               f"({evaluation['ate_rmse_percent_of_path']:.2f}% of {evaluation['path_length_m']:.2f} m)"
+        if "cloud" in evaluation:
+            line += f"; map points median distance to GT cloud {evaluation['cloud']['median']:.4f} m"
+        print(line)
+    return 0

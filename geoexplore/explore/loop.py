@@ -1,0 +1,466 @@
+"""The closed exploration loop: one deterministic :meth:`Explorer.step` over all stages.
+
+One step is one camera frame on the simulated clock (``1 / frame_rate_hz``):
+
+1. render the camera at the drone's true pose (every frame in slam mode; at the scan rate
+   in oracle mode: that is all the oracle needs);
+2. perception: SLAM tracking + alignment (slam) or sparse depth points at the true pose
+   (oracle) give the world-frame pose estimate and, per keyframe or scan, a scan;
+3. map: each scan goes into the occupancy map (Ω-bounded), then the frontier tracker;
+4. planning on events: the path is done or asks for a replan, a collision, the periodic
+   check (the planner keeps its path while it is valid and its frontier lives);
+5. the path follower turns the path into a velocity command (or the planner's own
+   command is sent as is), the drone flies it for one step; the bumper reports contact.
+
+The loop never reads ground truth except in oracle mode's pose and depth, and the
+alignment reference in slam mode without ``real_life``. Coverage against ground truth is
+measured on the side, for the report only. Everything is seeded and single-threaded, so a
+run is a pure function of its configuration (bit for bit, except wall-clock fields).
+"""
+
+import logging
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from geoexplore.errors import ExploreError
+from geoexplore.explore.config import ExploreConfig
+from geoexplore.geometry.transforms import T_BODY_CAM, yaw_matrix
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class StepInfo:
+    """What one step did (for progress displays and tests).
+
+    Attributes
+    ----------
+    stamp : float
+        Simulated time at the end of the step, s.
+    phase : str
+        ``init`` (slam: waiting for SLAM and alignment), ``explore``, or ``done``.
+    state : str
+        Short status: follower mode, tracking, or the termination reason.
+    coverage : float or None
+        Last measured coverage (ground truth, report only).
+    n_frontiers : int
+    terminated : str or None
+    """
+
+    stamp: float
+    phase: str
+    state: str
+    coverage: float | None
+    n_frontiers: int
+    terminated: str | None
+
+
+def _level(p, yaw) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = yaw_matrix(yaw)
+    T[:3, 3] = p
+    return T
+
+
+class Explorer:
+    """The exploration loop's state: simulator, perception, map, frontiers, planner, follower.
+
+    Parameters
+    ----------
+    config : ExploreConfig
+    planner : Planner, optional
+        A planner instance (anything with ``name`` and ``plan(snapshot)``); default
+        ``make_planner(config.policy, policy_config)``.
+    world : World, optional
+        An already loaded world (default: ``load_world(config.world)``).
+    """
+
+    def __init__(self, config: ExploreConfig, planner=None, world=None):
+        from geoexplore.explore.coverage import CoverageEvaluator
+        from geoexplore.explore.oracle import OraclePerception, grid_stride
+        from geoexplore.mapping.dead_reckoning import DeadReckoning
+        from geoexplore.mapping.frontiers import FrontierConfig, FrontierTracker
+        from geoexplore.mapping.occupancy import OccupancyMap
+        from geoexplore.mapping.viewpoints import ViewpointConfig
+        from geoexplore.planning.follower import FollowerConfig, PathFollower
+        from geoexplore.planning.policies import Planner, PolicyConfig, make_planner
+        from geoexplore.planning.reward import RewardTracker
+        from geoexplore.planning.rrt_star import RRTStarConfig
+        from geoexplore.sim import load_world, make_renderer
+        from geoexplore.sim.collision import collision_world_for
+        from geoexplore.sim.drone import Drone, DroneConfig
+
+        if not isinstance(config, ExploreConfig):
+            raise ExploreError(f"config must be an ExploreConfig, got {type(config).__name__}")
+        self.config = cfg = config
+        self.world = world if world is not None else load_world(cfg.world)
+        self.omega = self.world.omega
+        self.camera = self.world_camera()
+        self.renderer = make_renderer(self.world, self.camera, backend=cfg.renderer)
+        self.drone = Drone(cfg.drone or DroneConfig(), collision_world_for(self.world), self.world.start_pose)
+        self.map = OccupancyMap(cfg.resolution_for(self.omega), bounds=self.omega)
+        large = cfg.large_world(self.omega)
+        self.max_range = cfg.range_for(self.omega)
+        # a large outdoor Ω: bigger frontier pieces, viewpoints farther out and at more heights, gain over
+        # the longer range (fewer, better goals); indoors the mapping layer's defaults
+        fcfg = cfg.frontier or (FrontierConfig(max_cluster_extent=5.0) if large else FrontierConfig())
+        vcfg = cfg.viewpoint or (ViewpointConfig(radii=(1.5, 3.0, 5.0), heights=(0.0, -1.0, 1.0),
+                                                 max_range=min(self.max_range, 10.0)) if large else ViewpointConfig())
+        self.frontiers = FrontierTracker(fcfg, vcfg, camera=self.camera, T_body_cam=T_BODY_CAM)
+        if planner is None:
+            pc = cfg.policy_config or PolicyConfig(seed=cfg.seed + 1, rrt=RRTStarConfig(time_budget_s=None))
+            planner = make_planner(cfg.policy, pc)
+        elif not isinstance(planner, Planner):
+            raise ExploreError(f"planner must have a name and a plan(snapshot) method, got {type(planner).__name__}")
+        self.planner = planner
+        fol = cfg.follower
+        if fol is None:
+            # the oracle has no motion blur or tracking to lose: full speed in a large world
+            fol = FollowerConfig(cruise_speed=1.5) if (large and cfg.mode == "oracle") else FollowerConfig()
+        self.follower = PathFollower(fol)
+        self.reward = RewardTracker()
+        self.dead_reckoning = DeadReckoning(self.world.start_position, use_altitude=False)
+        self.coverage_eval = CoverageEvaluator(self.world, self.map, cfg.coverage_samples, cfg.surface_samples,
+                                               cfg.seed)
+        if cfg.mode == "oracle":
+            stride = cfg.oracle_stride_px or grid_stride(self.camera, self.map.resolution, self.max_range)
+            self.oracle = OraclePerception(self.camera, stride, cfg.oracle_scan_rate_hz, self.max_range, cfg.seed)
+            self.slam = None
+        else:
+            from geoexplore.explore.perception import SlamPerception
+
+            slam_cfg = cfg.slam
+            if slam_cfg is None:
+                from geoexplore.slam.config import SlamConfig
+
+                slam_cfg = SlamConfig(seed=cfg.seed)
+            self.oracle = None
+            self.slam = SlamPerception(self.camera, self.omega, slam_cfg, cfg.alignment, cfg.alignment_rate_hz,
+                                       cfg.real_life, self.max_range)
+        # --- loop state
+        self.step_index = 0
+        self.stamp = 0.0
+        self.phase = "init" if self.slam is not None else "explore"
+        self.terminated: str | None = None
+        self.reason = ""
+        self.interrupted = False
+        self._init_started = 0.0
+        self._next_replan = 0.0
+        self._next_coverage = 0.0
+        self._planner_cmd = None
+        self._last_path = None
+        self._fail_since = None
+        self._empty_since = None
+        self._last_failure = ""
+        self._last_points = np.zeros((0, 3))
+        self._est = self.world.start_pose.copy() if self.slam is None else None
+        self._last_est = self.world.start_pose.copy()
+        self._ever_aligned = False
+        self._was_colliding = False
+        self._was_lost = False
+        self._lost_open = False
+        self._known = 0
+        self._p_prev = self.drone.position
+        # --- counters and logs (bounded: one row per kept step / per coverage period)
+        self.path_length = 0.0
+        self.collisions = 0
+        self.tracking_lost_events = 0
+        self.tracking_recovered_events = 0
+        self.n_replans = 0
+        self.n_paths = 0
+        self.n_plan_failures = 0
+        self.replan_wall_s: list = []
+        self.scans = 0
+        self.points_inserted = 0
+        self.points_dropped_nan = 0
+        self.points_dropped_outside = 0
+        self.coverage_rows: list = []  # (t, coverage, known voxels, path length, collisions)
+        self._traj_t: list = []
+        self._traj_gt: list = []
+        self._traj_est: list = []
+        self.wall_time_s = 0.0
+
+    # ------------------------------------------------------------------ helpers
+    def world_camera(self):
+        from geoexplore.geometry import ARDRONE_FRONT
+
+        return ARDRONE_FRONT
+
+    @property
+    def done(self) -> bool:
+        return self.terminated is not None
+
+    def _finish(self, how: str, reason: str) -> None:
+        if self.terminated is None:
+            self.terminated, self.reason = how, reason
+            self.phase = "done"
+            log.info("t=%.2f: %s (%s)", self.stamp, how, reason)
+
+    def _insert(self, scan) -> None:
+        r = self.map.insert_scan(scan.points, scan.origin, max_range=self.max_range)
+        changed = [r.changed_keys]
+        if len(scan.free_ends):
+            changed += self._insert_free(scan.origin, np.asarray(scan.free_ends))
+        self.frontiers.update(self.map, changed_keys=np.concatenate(changed) if len(changed) > 1 else None)
+        self.scans += 1
+        self.points_inserted += r.n_points - r.n_nan - r.n_outside
+        self.points_dropped_nan += r.n_nan + scan.n_nan
+        self.points_dropped_outside += r.n_outside + scan.n_outside
+        self._last_points = np.asarray(scan.points)
+
+    def _insert_free(self, origin, ends, bin_m: float = 0.25) -> list:
+        """Free-only rays of different lengths: one insert per length bin, with the bin's lower edge as
+        ``max_range`` and the end point placed beyond it (OctoMap's rule: clear up to the range, mark nothing)."""
+        d = ends - origin
+        L = np.linalg.norm(d, axis=1)
+        u = d / np.maximum(L, 1e-9)[:, None]
+        b = np.floor(L / bin_m).astype(np.int64)
+        out = []
+        for k in np.unique(b[b >= 1]).tolist():
+            sel = b == k
+            rng = k * bin_m
+            r = self.map.insert_scan(origin + u[sel] * (2.0 * rng + 1.0), origin, max_range=rng)
+            out.append(r.changed_keys)
+        return out
+
+    def measure_coverage(self) -> float:
+        """Coverage of the current map against ground truth (report only)."""
+        return self.coverage_eval.coverage(self.map)
+
+    # ------------------------------------------------------------------ step
+    def step(self) -> StepInfo:
+        """Advance the loop by one frame on the simulated clock."""
+        if self.terminated is not None:
+            return self._info()
+        t0 = time.perf_counter()
+        cfg = self.config
+        dt = cfg.dt
+        t = self.step_index * dt
+        self.stamp = t
+        T_true = self.drone.T_world_body
+        nav = self.drone.navdata()
+        p_dr = self.dead_reckoning.update(nav)
+        colliding = self.drone.colliding
+
+        # --- perception
+        tracking = "ok"
+        if self.oracle is not None:
+            self._est = T_true
+            if self.oracle.due(t):
+                frame = self.renderer.render(T_true @ T_BODY_CAM)
+                self._insert(self.oracle.scan(t, frame.depth, T_true @ T_BODY_CAM))
+        else:
+            tracking = self._slam_step(t, T_true, nav, p_dr)
+        if self._est is not None:
+            self._last_est = self._est
+        # the pose the controller flies by: the estimate, else dead reckoning from the last estimate
+        T_ctrl = self._est if self._est is not None else self._dead_reckoned_pose(nav)
+
+        # --- planning on events, then control
+        from geoexplore.messages import VelocityCommand
+        from geoexplore.planning.follower import FollowerMode
+        from geoexplore.planning.snapshot import TrackingStatus
+
+        status = {"ok": TrackingStatus.OK, "lost": TrackingStatus.LOST}.get(tracking, TrackingStatus.NOT_INITIALIZED)
+        if self.phase == "init":
+            cmd = self._init_command(t)
+            if colliding:
+                cmd = self.follower.command(t, T_ctrl, True, TrackingStatus.OK)
+        else:
+            busy = self.follower.mode in (FollowerMode.BACKOFF, FollowerMode.RETRACE) or status == TrackingStatus.LOST
+            need = (self.follower.needs_replan or (self.follower.done and self._planner_cmd is None)
+                    or t + 1e-9 >= self._next_replan)
+            if need and not busy and not colliding:
+                self._replan(t, T_ctrl, colliding, status)
+            cmd_f = self.follower.command(t, T_ctrl, colliding, status)
+            if self.follower.mode in (FollowerMode.BACKOFF, FollowerMode.RETRACE) or colliding:
+                cmd = cmd_f
+            elif self._planner_cmd is not None:
+                cmd = self._planner_cmd
+            elif self.follower.path is not None:
+                cmd = cmd_f
+            else:
+                cmd = self._look_around()
+            if not isinstance(cmd, VelocityCommand):
+                raise ExploreError(f"planner command must be a VelocityCommand, got {type(cmd).__name__}")
+
+        # --- fly
+        self.drone.step(cmd, dt)
+        p = self.drone.position
+        self.path_length += float(np.linalg.norm(p - self._p_prev))
+        self._p_prev = p
+        now_colliding = self.drone.colliding
+        if now_colliding and not self._was_colliding:  # an event: the rising edge of /colliding
+            self.collisions += 1
+            log.info("t=%.2f: collision at %s", t, np.round(p, 2).tolist())
+        self._was_colliding = now_colliding
+
+        # --- bookkeeping: reward, trajectories, coverage, termination
+        known = self.map.count_known()
+        lost = tracking == "lost"
+        self.reward.step(max(0, known - self._known), lost, now_colliding)
+        self._known = known
+        if self.step_index % cfg.keep_trajectory_every == 0:
+            self._traj_t.append(t)
+            self._traj_gt.append(T_true)
+            self._traj_est.append(None if self._est is None else self._est)
+        self.step_index += 1
+        self.stamp = self.step_index * dt
+        if self.stamp + 1e-9 >= self._next_coverage:
+            self._next_coverage = self.stamp + cfg.coverage_period_s
+            self.coverage_rows.append((self.stamp, self.measure_coverage(), known, self.path_length,
+                                       self.collisions))
+        if self.terminated is None and self.stamp + 1e-9 >= cfg.max_time_s:
+            self._finish("timeout", f"reached max_time_s = {cfg.max_time_s:g}")
+        self.wall_time_s += time.perf_counter() - t0
+        return self._info()
+
+    def _info(self) -> StepInfo:
+        cov = self.coverage_rows[-1][1] if self.coverage_rows else None
+        state = self.terminated or (self.phase if self.phase == "init" else self.follower.mode.value)
+        return StepInfo(self.stamp, self.phase, state, cov, len(self.frontiers._clusters), self.terminated)
+
+    def _dead_reckoned_pose(self, nav) -> np.ndarray:
+        """Last estimate moved by the navdata velocity over one step (no ground truth)."""
+        p = self._last_est[:3, 3] + self.dead_reckoning.world_velocity(nav) * self.config.dt
+        T = _level(p, nav.yaw)
+        self._last_est = T
+        return T
+
+    def _look_around(self):
+        from geoexplore.messages import VelocityCommand
+
+        if self.slam is None:
+            return VelocityCommand(yaw_rate=self.config.look_around_rate)
+        return VelocityCommand.hover()
+
+    # ------------------------------------------------------------------ slam
+    def _slam_step(self, t, T_true, nav, p_dr) -> str:
+        cfg = self.config
+        frame = self.renderer.render(T_true @ T_BODY_CAM)
+        if cfg.real_life:
+            ref = (_level(p_dr, nav.yaw) @ T_BODY_CAM)[:3, 3]
+        else:
+            ref = (T_true @ T_BODY_CAM)[:3, 3]
+        out = self.slam.track(t, frame.grey, ref, nav.yaw)
+        for scan in out.scans:
+            self._insert(scan)
+        self._est = out.T_world_body
+        tracked = out.state in ("ok", "relocalized")
+        if out.map_changed and self._ever_aligned:
+            self.phase, self._init_started = "init", t
+            self.follower.clear()
+        if self._est is not None and self.phase == "init":
+            self.phase = "explore"
+            self._ever_aligned = True
+            self._next_replan = t
+            log.info("t=%.2f: SLAM aligned (s = %.4f); exploring", t, self.slam.sim3.s)
+        if self.phase == "init" and not self._ever_aligned and t - self._init_started > cfg.no_init_after_s:
+            st = self.slam.slam.state
+            why = (f"SLAM state {st!r} after {cfg.no_init_after_s:g} s" if st == "not_initialized"
+                   else f"no alignment after {cfg.no_init_after_s:g} s: "
+                   f"{getattr(self.slam.last_alignment, 'reason', 'no estimate')}")
+            self._finish("no_init", why)
+        if out.state == "lost" and self._ever_aligned:
+            if not self._lost_open:
+                self.tracking_lost_events += 1
+                self._lost_open = True
+            return "lost"
+        if tracked and self._lost_open:
+            self._lost_open = False
+            self.tracking_recovered_events += 1
+        return "ok" if tracked else "not_initialized"
+
+    def _init_command(self, t):
+        """Scripted initialisation flight: translation with parallax, then a closed square.
+
+        Monocular SLAM initialises from translation (never from rotation in place), and the
+        alignment needs motion that is not collinear. The thesis' protocol (take off, short
+        forward flight) comes first, then the square's sides (left, back, right), repeated.
+        """
+        from geoexplore.messages import VelocityCommand
+
+        v = self.config.init_speed
+        side = 2.0  # seconds per leg
+        k = int(((t - self._init_started) // side) % 6)
+        legs = [(v, 0.0), (0.0, v), (-v, 0.0), (0.0, -v), (v, 0.0), (-v, 0.0)]
+        vx, vy = legs[k]
+        return VelocityCommand(vx=vx, vy=vy)
+
+    # ------------------------------------------------------------------ planning
+    def snapshot(self, t, T_world_body, colliding, tracking):
+        """The planner's immutable input at ``t``."""
+        from geoexplore.planning.snapshot import PlannerSnapshot
+
+        return PlannerSnapshot(t, T_world_body, self.map.snapshot(), self.omega, frontiers=self.frontiers.frontiers,
+                               points=self._last_points, colliding=bool(colliding), tracking=tracking,
+                               map_version=self.map.scan_count)
+
+    def _replan(self, t, T, colliding, tracking) -> None:
+        from geoexplore.messages import VelocityCommand
+        from geoexplore.planning.snapshot import Path
+
+        snap = self.snapshot(t, T, colliding, tracking)
+        w0 = time.perf_counter()
+        res = self.planner.plan(snap)
+        self.replan_wall_s.append(time.perf_counter() - w0)
+        self.n_replans += 1
+        self._next_replan = t + self.config.replan_period_s
+        if isinstance(res, Path):
+            if res is not self._last_path or self.follower.done or self.follower.needs_replan:
+                self.follower.set_path(res)
+                self.n_paths += 1
+            self._last_path = res
+            self._planner_cmd = None
+            self._fail_since = self._empty_since = None
+        elif isinstance(res, VelocityCommand):
+            self._planner_cmd = res
+            self.follower.clear()
+            self._fail_since = self._empty_since = None
+            self._next_replan = t  # a reactive planner is asked every step
+        elif not res:
+            self.follower.clear()
+            self._planner_cmd = None
+            self._last_path = None
+            self.n_plan_failures += 1
+            self._last_failure = getattr(res, "reason", str(res))
+            if not snap.frontiers:
+                self._fail_since = None
+                if self._empty_since is None:
+                    self._empty_since = t
+                # look around once more before calling it complete (a new view may open a frontier)
+                if t - self._empty_since >= min(3.0, self.config.stuck_after_s):
+                    self._finish("complete", "no frontier left in Ω")
+            else:
+                self._empty_since = None
+                if self._fail_since is None:
+                    self._fail_since = t
+                if t - self._fail_since >= self.config.stuck_after_s:
+                    self._finish("stuck", f"no frontier reachable for {self.config.stuck_after_s:g} s: "
+                                          f"{self._last_failure}")
+        else:
+            raise ExploreError(f"planner {getattr(self.planner, 'name', '?')!r} returned {type(res).__name__}; "
+                               "expected a Path, a VelocityCommand or a PlanFailure")
+
+    # ------------------------------------------------------------------ results
+    def trajectories(self):
+        """(gt, est) Trajectory objects (est only where an estimate existed), T_world_body."""
+        from geoexplore.geometry.trajectory import Trajectory
+
+        t = np.asarray(self._traj_t, dtype=np.float64)
+        gt = Trajectory(t, np.asarray(self._traj_gt, dtype=np.float64).reshape(-1, 4, 4))
+        keep = [i for i, T in enumerate(self._traj_est) if T is not None]
+        est = Trajectory(t[keep], np.asarray([self._traj_est[i] for i in keep], dtype=np.float64).reshape(-1, 4, 4))
+        return gt, est
+
+    def ate_rmse(self) -> float | None:
+        """RMS of |p_est - p_true| over the steps with an estimate (the loop's world frame), metres."""
+        d = [np.linalg.norm(e[:3, 3] - g[:3, 3]) for e, g in zip(self._traj_est, self._traj_gt) if e is not None]
+        if not d:
+            return None
+        return float(math.sqrt(float(np.mean(np.square(d)))))
+
+

@@ -1,0 +1,207 @@
+"""Viewpoints for a frontier cluster, in the spirit of FUEL (Zhou et al. 2021, sec. IV-B).
+
+Candidates are sampled on cylinders around the cluster's centroid; a candidate is
+kept when it lies in known free space inside Ω with ``clearance`` to the nearest
+obstacle voxel. Its yaw faces the centroid. Its gain is the number of the cluster's
+unknown voxels (the unknown 6-neighbours of its frontier voxels) that project into
+the camera image, within ``max_range``, with a line of sight through free space
+(pinhole projection without lens distortion: a frustum test, not a render).
+"""
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from geoexplore.errors import MappingError
+from geoexplore.geometry import ARDRONE_FRONT, PinholeCamera
+from geoexplore.geometry.transforms import T_BODY_CAM
+from geoexplore.mapping.raycast import view_gains
+
+
+@dataclass(frozen=True)
+class Viewpoint:
+    """A safe drone position with a yaw facing a frontier cluster.
+
+    Attributes
+    ----------
+    position : (3,) float64
+        Body origin in the world, metres.
+    yaw : float
+        Heading about world z, radians (body x towards the cluster).
+    gain : int
+        Unknown voxels of the cluster visible from here (information gain).
+    """
+
+    position: np.ndarray = field(repr=False)
+    yaw: float
+    gain: int
+
+    def __post_init__(self):
+        p = np.array(self.position, dtype=np.float64).reshape(3)
+        p.flags.writeable = False
+        object.__setattr__(self, "position", p)
+        object.__setattr__(self, "yaw", float(self.yaw))
+        object.__setattr__(self, "gain", int(self.gain))
+
+    def T_world_body(self) -> np.ndarray:
+        """(4, 4) pose with zero roll and pitch."""
+        c, s = np.cos(self.yaw), np.sin(self.yaw)
+        T = np.eye(4)
+        T[:3, :3] = [[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]
+        T[:3, 3] = self.position
+        return T
+
+
+@dataclass(frozen=True)
+class ViewpointConfig:
+    """Sampling and acceptance of viewpoints.
+
+    Attributes
+    ----------
+    radii : tuple of float
+        Horizontal distances from the centroid, metres.
+    n_angles : int
+        Candidates per circle.
+    heights : tuple of float
+        Vertical offsets from the centroid, metres.
+    clearance : float
+        Minimum distance to any obstacle voxel (the drone radius plus margin), metres.
+    unknown_is_obstacle : bool
+        Unknown voxels count as obstacles for the clearance (safe default).
+    max_range : float
+        Farthest unknown voxel that counts as seen, metres (depth of the useful frustum).
+    min_gain : int
+        Viewpoints seeing fewer unknown voxels are dropped.
+    max_viewpoints : int
+        Best viewpoints kept per cluster (by gain, descending).
+    max_targets : int
+        Unknown voxels sampled per cluster for the gain (evenly spread).
+    """
+
+    radii: tuple = (1.0, 1.8, 2.6)
+    n_angles: int = 16
+    heights: tuple = (0.0, -0.4, 0.4)
+    clearance: float = 0.4
+    unknown_is_obstacle: bool = True
+    max_range: float = 5.0
+    min_gain: int = 1
+    max_viewpoints: int = 5
+    max_targets: int = 64
+
+    def __post_init__(self):
+        if not self.radii or min(self.radii) <= 0:
+            raise MappingError(f"viewpoint radii must be positive, got {self.radii}")
+        if self.n_angles < 1 or self.max_viewpoints < 1 or self.max_targets < 1:
+            raise MappingError("n_angles, max_viewpoints and max_targets must be >= 1")
+        if self.clearance < 0 or self.max_range <= 0:
+            raise MappingError(f"need clearance >= 0 and max_range > 0, got {self.clearance}, {self.max_range}")
+
+
+def cluster_unknown_neighbours(view, keys: np.ndarray) -> np.ndarray:
+    """(u, 3) int64 unique unknown 6-neighbours inside the domain of the voxels ``keys`` (k, 3)."""
+    from geoexplore.mapping.frontier_kernels import unknown_neighbours
+
+    K = np.ascontiguousarray(keys, dtype=np.int64)
+    lin = np.unique(unknown_neighbours(K, view._kmin, view._kmax, view._nb, view._tkeys, view._tvals, view._blocks))
+    kmin = view._kmin
+    n = view._kmax - kmin + 1
+    return np.stack([lin % n[0], (lin // n[0]) % n[1], lin // (n[0] * n[1])], axis=1) + kmin
+
+
+def candidate_positions(centroid: np.ndarray, config: ViewpointConfig) -> np.ndarray:
+    """(c, 3) candidate positions on cylinders around ``centroid``, deterministic order."""
+    ang = np.arange(config.n_angles) * (2.0 * np.pi / config.n_angles)
+    r = np.asarray(config.radii, float)
+    h = np.asarray(config.heights, float)
+    R, A, H = np.meshgrid(r, ang, h, indexing="ij")
+    off = np.stack([R * np.cos(A), R * np.sin(A), H], axis=-1).reshape(-1, 3)
+    return centroid + off
+
+
+def viewpoints_for_cluster(view, keys, config: ViewpointConfig | None = None, camera: PinholeCamera | None = None,
+                           T_body_cam: np.ndarray | None = None) -> tuple:
+    """Best viewpoints for one frontier cluster.
+
+    Parameters
+    ----------
+    view : OccupancyMap or MapSnapshot
+    keys : (k, 3) int64
+        Global keys of the cluster's frontier voxels.
+    config : ViewpointConfig
+    camera : PinholeCamera
+        Defaults to the AR.Drone front camera.
+    T_body_cam : (4, 4) float64
+        Camera mount; defaults to ``geoexplore.geometry.transforms.T_BODY_CAM``.
+
+    Returns
+    -------
+    tuple of Viewpoint, best gain first (empty when no candidate is safe and sees anything).
+    """
+    return viewpoints_for_clusters(view, [keys], config, camera, T_body_cam)[0]
+
+
+def viewpoints_for_clusters(view, keys_list, config: ViewpointConfig | None = None,
+                            camera: PinholeCamera | None = None, T_body_cam: np.ndarray | None = None) -> list:
+    """:func:`viewpoints_for_cluster` for many clusters at once (one pass of each kernel).
+
+    Returns a list with one tuple of Viewpoint per cluster, in the order given.
+    """
+    cfg = config or ViewpointConfig()
+    cam = camera or ARDRONE_FRONT
+    Tbc = T_BODY_CAM if T_body_cam is None else np.asarray(T_body_cam, float)
+    out = [()] * len(keys_list)
+    res = view.resolution
+    centroids, targets, t_off, live = [], [], [0], []
+    for ci, keys in enumerate(keys_list):
+        keys = np.asarray(keys, dtype=np.int64).reshape(-1, 3)
+        if keys.shape[0] == 0:
+            continue
+        tk = cluster_unknown_neighbours(view, keys)
+        if tk.shape[0] == 0:
+            continue
+        if tk.shape[0] > cfg.max_targets:
+            tk = tk[np.linspace(0, tk.shape[0] - 1, cfg.max_targets).round().astype(np.int64)]
+        live.append(ci)
+        centroids.append(((keys + 0.5) * res).mean(axis=0))
+        targets.append((tk + 0.5) * res)
+        t_off.append(t_off[-1] + tk.shape[0])
+    if not live:
+        return out
+    centroids = np.array(centroids)
+    targets = np.ascontiguousarray(np.concatenate(targets))
+    t_off = np.array(t_off, dtype=np.int64)
+    base = candidate_positions(np.zeros(3), cfg)
+    cand = (centroids[:, None, :] + base[None, :, :]).reshape(-1, 3)
+    owner = np.repeat(np.arange(len(live)), base.shape[0])
+    margin = min(cfg.clearance, 0.49 * float(view.domain.size.min()))
+    lo = view._kmin * res + margin
+    hi = (view._kmax + 1) * res - margin
+    keep = np.all((cand >= lo) & (cand <= hi), axis=1)
+    cand, owner = cand[keep], owner[keep]
+    keep = view.state_at(cand) == 0 if cand.shape[0] else np.zeros(0, bool)
+    cand, owner = cand[keep], owner[keep]
+    if cfg.clearance > 0 and cand.shape[0]:
+        d = view.distance_to_obstacle(cand, unknown_is_obstacle=cfg.unknown_is_obstacle,
+                                      max_distance=cfg.clearance)
+        keep = d >= cfg.clearance
+        cand, owner = cand[keep], owner[keep]
+    if cand.shape[0] == 0:
+        return out
+    cand = np.ascontiguousarray(cand)
+    yaw = np.arctan2(centroids[owner, 1] - cand[:, 1], centroids[owner, 0] - cand[:, 0])
+    intr = np.array([cam.fx, cam.fy, cam.cx, cam.cy, cam.width, cam.height], dtype=np.float64)
+    gain = view_gains(cand, yaw, t_off[owner], t_off[owner + 1], targets, np.ascontiguousarray(Tbc[:3, :3]),
+                      np.ascontiguousarray(Tbc[:3, 3]), intr, float(cfg.max_range), res, 1.0 / res, view._kmin,
+                      view._kmax, view._nb, view._tkeys, view._tvals, view._blocks)
+    near = np.linalg.norm(cand - centroids[owner], axis=1)
+    # per cluster: best gain first; ties nearer to the centroid, then sampling order (deterministic)
+    order = np.lexsort((np.arange(cand.shape[0]), near, -gain, owner))
+    ok = gain[order] >= cfg.min_gain
+    order = order[ok]
+    own_sorted = owner[order]
+    starts = np.searchsorted(own_sorted, np.arange(len(live)), side="left")
+    ends = np.searchsorted(own_sorted, np.arange(len(live)), side="right")
+    for j, ci in enumerate(live):
+        sel = order[starts[j]:min(ends[j], starts[j] + cfg.max_viewpoints)]
+        out[ci] = tuple(Viewpoint(cand[i], float(yaw[i]), int(gain[i])) for i in sel)
+    return out

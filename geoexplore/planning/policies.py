@@ -1,0 +1,512 @@
+"""Goal selection: the :class:`Planner` protocol, its factory, and the three shipped policies.
+
+A planner takes an immutable :class:`~geoexplore.planning.snapshot.PlannerSnapshot` and returns
+a :class:`~geoexplore.planning.snapshot.Path`, a :class:`~geoexplore.messages.VelocityCommand`,
+or a falsy :class:`~geoexplore.planning.snapshot.PlanFailure`. Users bring their own with
+:func:`register_planner` (see docs/planning.md)::
+
+    class Hover:
+        name = "hover"
+        def plan(self, snapshot):
+            return VelocityCommand.hover()
+
+    register_planner("hover", lambda config: Hover())
+    planner = make_planner("hover")
+
+Shipped policies (all frontier policies share :class:`FrontierPlanner`'s replanning rule:
+keep the current path while it stays valid and its frontier exists, otherwise choose again;
+when RRT* finds no path to a candidate, try the next one):
+
+``gain``
+    FUEL-style: maximise information gain over the time it costs to get there,
+    ``score = gain / (path_length / v_max + |Δyaw| / yaw_rate_max)`` (Zhou et al. 2021).
+    Candidates are ranked by the optimistic score with the straight-line distance (a lower
+    bound of the path length); RRT* runs in that order and stops as soon as the best planned
+    score beats the next candidate's optimistic score (branch and bound).
+``nearest``
+    Yamauchi (1997): fly to the nearest frontier (its nearest viewpoint).
+``random``
+    A seeded random walk through space valid for the collision checker; the floor.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+from geoexplore.errors import PlanningError
+from geoexplore.messages import VelocityCommand
+from geoexplore.planning.collision import CollisionChecker, CollisionConfig
+from geoexplore.planning.snapshot import Path, PlanFailure, PlannerSnapshot, wrap_angle
+
+log = logging.getLogger(__name__)
+
+PlanResult = Path | VelocityCommand | PlanFailure
+
+
+@runtime_checkable
+class Planner(Protocol):
+    """What the exploration loop needs from a planner."""
+
+    name: str
+
+    def plan(self, snapshot: PlannerSnapshot) -> PlanResult:
+        """Decide what to do next from ``snapshot``.
+
+        Returning the same :class:`Path` object as last time means "keep following it".
+        """
+        ...
+
+
+@dataclass(frozen=True)
+class PolicyConfig:
+    """Configuration shared by the shipped policies.
+
+    Attributes
+    ----------
+    collision : CollisionConfig
+    rrt : RRTStarConfig or None
+        None = :class:`~geoexplore.planning.rrt_star.RRTStarConfig` defaults (kept lazy so
+        this module does not import the OMPL adapter).
+    seed : int
+        Base seed; the k-th RRT* run of a planner uses ``seed + k`` (> 0), the random walk
+        a numpy Generator seeded with ``seed``.
+    v_max, yaw_rate_max : float
+        The drone's limits used in the FUEL cost (m/s, rad/s).
+    max_candidates : int
+        RRT* runs per replan at most.
+    viewpoints_per_frontier : int
+        Best viewpoints of each frontier considered (by gain).
+    goal_reached : float
+        The current path's goal counts as reached within this distance, metres.
+    frontier_match : float
+        A frontier with another id but a centroid this close to the target's counts as the same.
+    max_visits : int
+        A goal region (``goal_reached`` * 3 radius) reached this many times is not chosen again
+        (frontiers that cannot be cleared from their viewpoints).
+    random_step : (float, float)
+        Step length range of the random walk, metres.
+    min_time_cost : float
+        ``gain``: floor of the time cost, seconds, so that viewpoints next to the drone do not win
+        on their tiny cost alone.
+    switch_factor : float or None
+        ``gain``: while following a path, switch to another viewpoint when its optimistic score is
+        more than this factor above the current target's (None: keep the target until it is
+        reached, gone or blocked).
+    tour_frontiers : int
+        ``gain``: when > 0, order the this many most promising frontiers along a short open tour
+        (greedy + 2-opt, FUEL's global tour in miniature) and fly to the first reachable one of
+        it; 0 ranks by the gain/time ratio alone.
+    """
+
+    collision: CollisionConfig = field(default_factory=CollisionConfig)
+    rrt: object | None = None
+    seed: int = 1
+    v_max: float = 1.5
+    yaw_rate_max: float = 1.0
+    max_candidates: int = 6
+    viewpoints_per_frontier: int = 2
+    goal_reached: float = 0.3
+    frontier_match: float = 1.0
+    max_visits: int = 2
+    random_step: tuple = (0.5, 2.5)
+    min_time_cost: float = 1.0
+    switch_factor: float | None = 2.0
+    tour_frontiers: int = 0
+
+    def __post_init__(self):
+        if self.seed <= 0:
+            raise PlanningError(f"seed must be > 0 (OMPL rejects 0), got {self.seed}")
+        if self.max_candidates < 1 or self.viewpoints_per_frontier < 1:
+            raise PlanningError("max_candidates and viewpoints_per_frontier must be >= 1")
+        if not (self.v_max > 0 and self.yaw_rate_max > 0):
+            raise PlanningError("v_max and yaw_rate_max must be > 0")
+
+
+@dataclass(frozen=True)
+class CandidateSet:
+    """All frontier viewpoints considered in one replan, as parallel arrays (n rows)."""
+
+    frontier_id: np.ndarray  # (n,) int64
+    centroid: np.ndarray  # (n, 3) the frontier's centroid
+    position: np.ndarray  # (n, 3) viewpoint positions, metres
+    yaw: np.ndarray  # (n,) radians
+    gain: np.ndarray  # (n,) unknown voxels visible
+
+    def __len__(self) -> int:
+        return int(self.frontier_id.shape[0])
+
+    def subset(self, mask) -> CandidateSet:
+        return CandidateSet(self.frontier_id[mask], self.centroid[mask], self.position[mask], self.yaw[mask],
+                            self.gain[mask])
+
+
+@dataclass(frozen=True)
+class Candidate:
+    """A frontier viewpoint considered as a goal."""
+
+    frontier_id: int
+    centroid: np.ndarray
+    position: np.ndarray
+    yaw: float
+    gain: float
+    key: float  # ranking key, larger is better
+
+
+class FrontierPlanner:
+    """Shared machinery of the frontier policies: checker cache, replanning rule, RRT* fallback.
+
+    Subclasses implement :meth:`score` (one number per candidate viewpoint, larger is better) and may
+override :meth:`choose`.
+    """
+
+    name = "frontier"
+
+    def __init__(self, config: PolicyConfig | None = None):
+        self.config = config or PolicyConfig()
+        self.checker: CollisionChecker | None = None
+        self.current: Path | None = None
+        self._target_centroid: np.ndarray | None = None
+        self._runs = 0
+        self._visits: list[list] = []  # [position, count] of reached goals
+        self.last_info: dict = {}
+
+    def invalidate(self) -> None:
+        """Forget the current path: the next :meth:`plan` chooses a new goal (e.g. after a back-off)."""
+        self.current = None
+
+    # -------------------------------------------------------------- helpers
+    def _rrt_config(self):
+        if self.config.rrt is not None:
+            return self.config.rrt
+        from geoexplore.planning.rrt_star import RRTStarConfig
+
+        return RRTStarConfig()
+
+    def bind(self, snapshot: PlannerSnapshot) -> CollisionChecker:
+        """The collision checker, created for Ω on first use and synced with the snapshot's map."""
+        if self.checker is None or self.checker.omega != snapshot.omega:
+            self.checker = CollisionChecker(snapshot.omega, self.config.collision)
+        version = snapshot.map_version or getattr(snapshot.map, "scan_count", None)
+        return self.checker.update(snapshot.map, snapshot.position, map_version=version)
+
+    def plan_to(self, checker, start, goal, goal_yaw=None, frontier_id=None) -> Path | PlanFailure:
+        """RRT* from ``start`` to ``goal`` with this planner's next seed."""
+        from geoexplore.planning.rrt_star import plan_path
+
+        self._runs += 1
+        return plan_path(checker, start, goal, goal_yaw=goal_yaw, config=self._rrt_config(),
+                         seed=self.config.seed + self._runs, frontier_id=frontier_id)
+
+    def _frontier_alive(self, snapshot: PlannerSnapshot) -> bool:
+        fid = self.current.frontier_id
+        if fid is None:
+            return True
+        for f in snapshot.frontiers:
+            if f.id == fid:
+                return True
+        c = self._target_centroid
+        return c is not None and any(np.linalg.norm(np.asarray(f.centroid) - c) <= self.config.frontier_match
+                                     for f in snapshot.frontiers)
+
+    def _remaining(self, p: np.ndarray) -> np.ndarray | None:
+        """Waypoints still ahead of ``p`` on the current path, starting at ``p``; None when reached."""
+        W = self.current.waypoints
+        if np.linalg.norm(W[-1] - p) <= self.config.goal_reached:
+            return None
+        seg = W[1:] - W[:-1]
+        L2 = np.maximum(np.einsum("ij,ij->i", seg, seg), 1e-12)
+        t = np.clip(np.einsum("ij,ij->i", p - W[:-1], seg) / L2, 0.0, 1.0)
+        d = np.linalg.norm(W[:-1] + t[:, None] * seg - p, axis=1)
+        i = int(np.argmin(d))
+        return np.vstack([p, W[i + 1:]])
+
+    def _still_good(self, snapshot: PlannerSnapshot, checker: CollisionChecker) -> bool:
+        if self.current is None:
+            return False
+        if snapshot.colliding:
+            return False
+        rest = self._remaining(snapshot.position)
+        if rest is None:
+            self._note_visit(self.current.goal)
+            return False
+        if not self._frontier_alive(snapshot):
+            log.debug("replan: frontier %s disappeared", self.current.frontier_id)
+            return False
+        # the first leg starts at the drone, whose own ball is always free; the rest must still be valid
+        if not checker.is_path_valid(rest):
+            log.debug("replan: path turned invalid")
+            return False
+        return True
+
+    def _note_visit(self, p):
+        r = 3 * self.config.goal_reached
+        for v in self._visits:
+            if np.linalg.norm(v[0] - p) <= r:
+                v[1] += 1
+                return
+        self._visits.append([np.asarray(p, dtype=np.float64), 1])
+
+    def candidates(self, snapshot: PlannerSnapshot) -> CandidateSet:
+        """Viewpoints of all frontiers (the best ``viewpoints_per_frontier`` of each), as arrays."""
+        k = self.config.viewpoints_per_frontier
+        fid, cen, pos, yaw, gain = [], [], [], [], []
+        for f in snapshot.frontiers:
+            vps = f.viewpoints
+            if len(vps) > k:
+                vps = sorted(vps, key=lambda v: -float(v.gain))[:k]
+            for v in vps:
+                fid.append(int(f.id))
+                cen.append(f.centroid)
+                pos.append(v.position)
+                yaw.append(float(v.yaw))
+                gain.append(float(v.gain))
+        cs = CandidateSet(np.array(fid, dtype=np.int64), np.array(cen, dtype=np.float64).reshape(-1, 3),
+                          np.array(pos, dtype=np.float64).reshape(-1, 3), np.array(yaw), np.array(gain))
+        if self._visits and len(cs):
+            r = 3 * self.config.goal_reached
+            keep = np.ones(len(cs), dtype=bool)
+            for v, count in self._visits:
+                if count >= self.config.max_visits:
+                    keep &= np.linalg.norm(cs.position - v, axis=1) > r
+            cs = cs.subset(keep)
+        return cs
+
+    # -------------------------------------------------------------- policy
+    def score(self, snapshot: PlannerSnapshot, cands: CandidateSet) -> np.ndarray:
+        """(n,) ranking score of each candidate, larger is better (subclasses implement this)."""
+        raise NotImplementedError
+
+    def rank(self, snapshot: PlannerSnapshot, cands: CandidateSet) -> list[Candidate]:
+        """The candidates worth an RRT* run, best first (ties keep the frontier order: deterministic)."""
+        key = np.asarray(self.score(snapshot, cands), dtype=np.float64)
+        order = np.argsort(-key, kind="stable")[: self.config.max_candidates + 1]
+        return [Candidate(int(cands.frontier_id[i]), cands.centroid[i], cands.position[i], float(cands.yaw[i]),
+                          float(cands.gain[i]), float(key[i])) for i in order]
+
+    def choose(self, snapshot: PlannerSnapshot, checker: CollisionChecker, ranked: list[Candidate]) -> PlanResult:
+        """First candidate RRT* reaches (in rank order), trying at most ``max_candidates``."""
+        tried = 0
+        last = None
+        for c in ranked[: self.config.max_candidates]:
+            tried += 1
+            path = self.plan_to(checker, snapshot.position, c.position, c.yaw, c.frontier_id)
+            if path:
+                self._target_centroid = c.centroid
+                return path
+            last = path
+        return PlanFailure(f"no reachable frontier: {tried} best candidate viewpoints tried"
+                           + (f", last: {last.reason}" if last is not None else ""))
+
+    def plan(self, snapshot: PlannerSnapshot) -> PlanResult:
+        checker = self.bind(snapshot)
+        if self._still_good(snapshot, checker):
+            return self.current
+        return self._choose_new(snapshot, checker)
+
+    def _choose_new(self, snapshot: PlannerSnapshot, checker: CollisionChecker) -> PlanResult:
+        self.current = None
+        cands = self.candidates(snapshot)
+        if len(cands) == 0:
+            return PlanFailure("no frontier left" if not snapshot.frontiers else "no frontier viewpoint left")
+        result = self.choose(snapshot, checker, self.rank(snapshot, cands))
+        if isinstance(result, Path):
+            self.current = result
+        return result
+
+
+def open_tour(start: np.ndarray, points: np.ndarray, cost_scale: float = 1.0) -> np.ndarray:
+    """Order of ``points`` (n, 3) for a short open tour from ``start`` (3,): greedy, then 2-opt.
+
+    Euclidean lengths (times ``cost_scale``); the tour does not return. A cheap stand-in for the
+    ATSP that FUEL solves over its frontier clusters.
+    """
+    n = len(points)
+    if n <= 1:
+        return np.arange(n)
+    P = np.vstack([start[None], points])
+    D = np.linalg.norm(P[:, None, :] - P[None, :, :], axis=2) * cost_scale
+    order, left = [0], set(range(1, n + 1))
+    while left:  # nearest neighbour
+        last = order[-1]
+        nxt = min(left, key=lambda j: (D[last, j], j))
+        order.append(nxt)
+        left.remove(nxt)
+    tour = np.array(order)
+    improved = True
+    while improved:  # 2-opt on the open path (node 0 = the drone stays first)
+        improved = False
+        for i in range(1, n):
+            a, b = tour[i - 1], tour[i]
+            for k in range(i + 1, n + 1):
+                c = tour[k]
+                d = tour[k + 1] if k < n else None
+                old = D[a, b] + (D[c, d] if d is not None else 0.0)
+                new = D[a, c] + (D[b, d] if d is not None else 0.0)
+                if new < old - 1e-9:
+                    tour[i:k + 1] = tour[i:k + 1][::-1]
+                    improved = True
+                    a, b = tour[i - 1], tour[i]
+    return tour[1:] - 1
+
+
+class GainPlanner(FrontierPlanner):
+    """FUEL-style information gain per unit of time-to-reach (see the module docstring)."""
+
+    name = "gain"
+
+    def _time_cost(self, snapshot: PlannerSnapshot, length, yaw):
+        """Lower bound of the time to reach a viewpoint, seconds: length / v_max + |Δyaw| / yaw_rate_max."""
+        cfg = self.config
+        dyaw = np.abs(wrap_angle(np.asarray(yaw) - snapshot.yaw))
+        # floored: a viewpoint next to the drone must not win on its tiny cost alone (stop-and-go hops)
+        return np.maximum(np.asarray(length) / cfg.v_max + dyaw / cfg.yaw_rate_max, cfg.min_time_cost)
+
+    def plan(self, snapshot: PlannerSnapshot) -> PlanResult:
+        checker = self.bind(snapshot)
+        if not self._still_good(snapshot, checker):
+            return self._choose_new(snapshot, checker)
+        factor = self.config.switch_factor
+        cands = self.candidates(snapshot) if factor is not None else ()
+        if len(cands) == 0:
+            return self.current
+        # switch targets when another viewpoint now promises clearly more gain per second (FUEL replans
+        # its tour continuously; a greedy policy that sticks to a stale goal wastes flight time)
+        rest = self._remaining(snapshot.position)
+        left = float(np.linalg.norm(np.diff(rest, axis=0), axis=1).sum())
+        current = self.current.info.get("gain", 0.0) / float(self._time_cost(snapshot, left, self.current.yaws[-1]))
+        if float(np.max(self.score(snapshot, cands))) <= factor * current:
+            return self.current
+        return self._choose_new(snapshot, checker)
+
+    def score(self, snapshot, cands):
+        # optimistic: the straight-line distance is a lower bound of the path length
+        ratio = cands.gain / self._time_cost(snapshot, np.linalg.norm(cands.position - snapshot.position, axis=1),
+                                             cands.yaw)
+        n = self.config.tour_frontiers
+        if not n:
+            return ratio
+        # FUEL's order: visit the frontiers along a short tour through each one's best viewpoint, so
+        # none is left behind to be fetched later; within the first frontier, the best viewpoint wins
+        fids = np.unique(cands.frontier_id)
+        best = np.array([np.flatnonzero(cands.frontier_id == f)[np.argmax(ratio[cands.frontier_id == f])]
+                         for f in fids])
+        best = best[np.argsort(-ratio[best], kind="stable")][:n]  # the tour visits the n most promising
+        tour = best[open_tour(snapshot.position, cands.position[best], 1.0 / self.config.v_max)]
+        key = ratio / (ratio.max() + 1.0) - len(tour) - 1.0  # outside the tour: after it, by ratio
+        key[tour] = -np.arange(len(tour), dtype=np.float64)  # tour order first
+        return key
+
+    def choose(self, snapshot, checker, ranked):
+        if self.config.tour_frontiers:
+            result = super().choose(snapshot, checker, ranked)
+            if isinstance(result, Path):
+                c = next(c for c in ranked if c.frontier_id == result.frontier_id)
+                result = Path(result.waypoints, result.yaws, result.frontier_id, info={**result.info, "gain": c.gain,
+                              "score": float(c.gain / self._time_cost(snapshot, result.length, c.yaw))})
+            return result
+        best, best_score, tried, last = None, -np.inf, 0, None
+        for c in ranked[: self.config.max_candidates]:
+            if best is not None and best_score >= c.key:
+                break  # optimistic bound of every remaining candidate is below the best planned score
+            tried += 1
+            path = self.plan_to(checker, snapshot.position, c.position, c.yaw, c.frontier_id)
+            if not path:
+                last = path
+                continue
+            score = float(c.gain / self._time_cost(snapshot, path.length, c.yaw))
+            if score > best_score:
+                best, best_score, best_c = path, score, c
+        if best is None:
+            return PlanFailure(f"no reachable frontier: {tried} best candidate viewpoints tried"
+                               + (f", last: {last.reason}" if last is not None else ""))
+        self._target_centroid = best_c.centroid
+        return Path(best.waypoints, best.yaws, best.frontier_id,
+                    info={**best.info, "score": best_score, "gain": best_c.gain})
+
+
+class NearestPlanner(FrontierPlanner):
+    """Yamauchi's classic frontier exploration: the nearest frontier first."""
+
+    name = "nearest"
+
+    def score(self, snapshot, cands):
+        return -np.linalg.norm(cands.position - snapshot.position, axis=1)
+
+
+class RandomWalkPlanner(FrontierPlanner):
+    """A seeded random walk: straight hops in random directions through valid space (the floor)."""
+
+    name = "random"
+
+    def __init__(self, config: PolicyConfig | None = None):
+        super().__init__(config)
+        self.rng = np.random.default_rng(self.config.seed)
+
+    def plan(self, snapshot: PlannerSnapshot) -> PlanResult:
+        checker = self.bind(snapshot)
+        if self._still_good(snapshot, checker):
+            return self.current
+        self.current = None
+        p = snapshot.position
+        lo, hi = self.config.random_step
+        for _ in range(50):
+            d = self.rng.normal(size=3)
+            d[2] *= 0.3  # mostly horizontal, as the camera looks that way
+            d /= np.linalg.norm(d)
+            q = p + self.rng.uniform(lo, hi) * d
+            if checker.is_state_valid(q) and checker.is_motion_valid(p, q):
+                yaw = float(np.arctan2(d[1], d[0]))
+                self.current = Path(np.vstack([p, q]), [yaw, yaw], info={"method": "random"})
+                return self.current
+        return PlanFailure("random walk: no valid step in 50 draws")
+
+
+_REGISTRY: dict[str, Callable[[object], Planner]] = {}
+
+
+def register_planner(name: str, factory: Callable[[object], Planner], overwrite: bool = False) -> None:
+    """Make ``make_planner(name, config)`` call ``factory(config)``.
+
+    Parameters
+    ----------
+    name : str
+        Policy name, as given to ``geoexplore explore --policy``.
+    factory : callable
+        ``factory(config) -> Planner``; ``config`` is whatever the caller passes (None by default).
+    overwrite : bool
+        Replace an existing registration instead of raising.
+    """
+    if not isinstance(name, str) or not name:
+        raise PlanningError(f"planner name must be a non-empty string, got {name!r}")
+    if not callable(factory):
+        raise PlanningError(f"planner factory for {name!r} is not callable")
+    if name in _REGISTRY and not overwrite:
+        raise PlanningError(f"planner {name!r} is already registered (pass overwrite=True to replace it)")
+    _REGISTRY[name] = factory
+
+
+def available_planners() -> list[str]:
+    """Names accepted by :func:`make_planner`, sorted."""
+    return sorted(_REGISTRY)
+
+
+def make_planner(name: str, config=None) -> Planner:
+    """A new planner instance by policy name (``gain``, ``nearest``, ``random`` or a registered one)."""
+    try:
+        factory = _REGISTRY[name]
+    except KeyError:
+        raise PlanningError(f"unknown planner {name!r}; available: {', '.join(available_planners())}") from None
+    planner = factory(config)
+    if not isinstance(planner, Planner):
+        raise PlanningError(f"planner factory {name!r} returned {type(planner).__name__}, which has no plan()/name")
+    return planner
+
+
+register_planner("gain", lambda config: GainPlanner(config))
+register_planner("nearest", lambda config: NearestPlanner(config))
+register_planner("random", lambda config: RandomWalkPlanner(config))

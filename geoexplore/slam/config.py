@@ -1,0 +1,178 @@
+"""Frozen configuration of the SLAM system (ORB-SLAM2/3's parameters as defaults).
+
+Every stage takes its own small frozen dataclass; :class:`SlamConfig` bundles them.
+Nothing here is mutable or module-global.
+"""
+
+from dataclasses import dataclass, field
+
+
+@dataclass(frozen=True)
+class OrbConfig:
+    """ORB extractor settings (ORB-SLAM2 ``ORBextractor`` defaults).
+
+    Attributes
+    ----------
+    n_features : int
+        Total keypoint budget over all pyramid levels.
+    scale_factor : float
+        Pyramid scale between levels (1.2).
+    n_levels : int
+        Pyramid levels (8).
+    fast_threshold, fast_min_threshold : int
+        FAST threshold (20) and the fallback used in cells without corners (7).
+    cell_size : int
+        Cell edge in pixels for the threshold fallback and the even distribution (30).
+    method : str
+        ``"orbslam"`` (pyramid, cells, even distribution) or ``"opencv"`` (plain ``cv2.ORB_create``).
+    """
+
+    n_features: int = 1000
+    scale_factor: float = 1.2
+    n_levels: int = 8
+    fast_threshold: int = 20
+    fast_min_threshold: int = 7
+    cell_size: int = 30
+    method: str = "orbslam"
+
+
+@dataclass(frozen=True)
+class InitConfig:
+    """Two-view monocular initialisation (ORB-SLAM ``Initializer``).
+
+    Attributes
+    ----------
+    ransac_iterations : int
+        RANSAC hypotheses for each of H and F (200).
+    sigma : float
+        Keypoint noise in pixels used in the scores (1.0).
+    rh_threshold : float
+        Homography chosen when ``RH = SH / (SH + SF) > rh_threshold`` (0.40).
+    min_parallax_deg : float
+        Median-ish parallax of triangulated points must exceed this (1 degree).
+    min_triangulated : int
+        At least this many good points (50).
+    min_matches : int
+        Matches needed before trying (100).
+    min_median_flow_px : float
+        Below this median keypoint displacement the camera is taken as static and
+        no initialisation is tried.
+    max_frames_apart : int
+        Re-pick the initial frame after this many failed attempts.
+    """
+
+    ransac_iterations: int = 200
+    sigma: float = 1.0
+    rh_threshold: float = 0.40
+    min_parallax_deg: float = 1.0
+    min_triangulated: int = 50
+    min_matches: int = 100
+    min_median_flow_px: float = 2.0
+    max_frames_apart: int = 30
+
+
+@dataclass(frozen=True)
+class TrackingConfig:
+    """Frame-to-map tracking (ORB-SLAM ``Tracking``).
+
+    Attributes
+    ----------
+    motion_search_radius : float
+        Window (pixels, times the level scale) around predicted projections (15, as ORB-SLAM mono).
+    local_map_search_radius : float
+        Window for the local-map search (ORB-SLAM: 1, or 3 just after relocalisation, times the
+        viewing-angle factor; we use a few pixels).
+    min_motion_matches : int
+        Fewer matches from the motion model fall back to the reference keyframe (20).
+    min_inliers : int
+        Pose accepted with at least this many inliers after the local map (30; 50 after relocalisation).
+    min_inliers_kf : int
+        A keyframe needs at least this many tracked points (15).
+    kf_ratio : float
+        New keyframe when tracked < kf_ratio * reference keyframe's points (0.9).
+    max_frames_between_kf : int
+        Force a keyframe after this many frames (ORB-SLAM: fps).
+    min_frames_between_kf : int
+        No keyframe sooner than this. ORB-SLAM uses 0 but inserts only while local mapping is idle,
+        which at camera rate spaces keyframes by a few frames; 3 reproduces that here.
+    local_keyframes : int
+        At most this many keyframes in the local map (80 in ORB-SLAM; smaller keeps Python fast).
+    pose_rounds : int
+        Rounds of pose optimisation with chi-square outlier rejection (4).
+    chi2 : float
+        Chi-square threshold at 95 % for 2 DoF (5.991).
+    motion_pose_rounds : int
+        Rounds for the pose optimisation after the motion-model search; the local-map optimisation
+        that follows always runs ``pose_rounds``.
+    """
+
+    motion_search_radius: float = 15.0
+    local_map_search_radius: float = 4.0
+    min_motion_matches: int = 20
+    min_inliers: int = 30
+    min_inliers_kf: int = 15
+    kf_ratio: float = 0.9
+    max_frames_between_kf: int = 20
+    min_frames_between_kf: int = 3
+    local_keyframes: int = 20
+    pose_rounds: int = 4
+    chi2: float = 5.991
+    motion_pose_rounds: int = 2
+
+
+@dataclass(frozen=True)
+class MappingConfig:
+    """Local mapping (ORB-SLAM ``LocalMapping``).
+
+    Attributes
+    ----------
+    covisibility_min_shared : int
+        A covisibility edge needs this many shared points (15).
+    triangulation_neighbours : int
+        Triangulate against this many best covisible keyframes (20 mono in ORB-SLAM; fewer here).
+    min_found_ratio : float
+        Cull a recent point when found/visible < this (0.25).
+    ba_window : int
+        Keyframes optimised in local BA (the current one and its best covisible ones).
+    ba_fixed : int
+        Oldest keyframes held fixed to fix the gauge when no other observer is outside the window.
+    ba_iterations : int
+        Levenberg-Marquardt iterations of local BA.
+    kf_cull_redundancy : float
+        Cull a keyframe when this fraction of its points are seen in >= 3 other keyframes (0.9).
+    ba_every : int
+        Run local BA on every n-th keyframe (1: every keyframe, as ORB-SLAM when it is not interrupted;
+        2 measured the same ATE on the room orbit at 22 % less CPU, docs/slam.md).
+    """
+
+    covisibility_min_shared: int = 15
+    triangulation_neighbours: int = 5
+    min_found_ratio: float = 0.25
+    ba_window: int = 5
+    ba_fixed: int = 2
+    ba_iterations: int = 5
+    kf_cull_redundancy: float = 0.9
+    ba_every: int = 2
+
+
+@dataclass(frozen=True)
+class SlamConfig:
+    """Everything the :class:`~geoexplore.slam.system.Slam` needs.
+
+    Attributes
+    ----------
+    seed : int
+        Seeds every RANSAC; a seeded run is reproducible.
+    local_ba : bool
+        Run GTSAM local bundle adjustment on each new keyframe.
+    loop_closing : bool
+        Run place recognition and loop closing when the back end provides it.
+    """
+
+    orb: OrbConfig = field(default_factory=OrbConfig)
+    init: InitConfig = field(default_factory=InitConfig)
+    tracking: TrackingConfig = field(default_factory=TrackingConfig)
+    mapping: MappingConfig = field(default_factory=MappingConfig)
+    seed: int = 0
+    local_ba: bool = True
+    loop_closing: bool = True

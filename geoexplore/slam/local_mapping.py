@@ -1,0 +1,322 @@
+"""Local mapping (ORB-SLAM ``LocalMapping``), run synchronously when a keyframe is inserted.
+
+Steps per keyframe: process it into the covisibility graph, cull recent map points,
+triangulate new points against the best covisible keyframes, fuse duplicates in the
+neighbours, local bundle adjustment in GTSAM (:func:`backend.local_bundle_adjust`), then
+cull redundant keyframes.
+"""
+
+import logging
+import time
+
+import numpy as np
+
+from geoexplore.slam import backend
+from geoexplore.slam.config import MappingConfig
+from geoexplore.slam.initializer import triangulate
+from geoexplore.slam.map import Keyframe, Map
+from geoexplore.slam.matching import TH_LOW, search_by_projection, search_for_triangulation
+
+log = logging.getLogger(__name__)
+
+
+def _skew(v):
+    return np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
+
+
+def fundamental_between(kf1: Keyframe, kf2: Keyframe, K: np.ndarray) -> np.ndarray:
+    """F21 mapping pixels of ``kf1`` to epipolar lines in ``kf2`` (x2^T F21 x1 = 0)."""
+    T21 = kf2.T_cam_world @ kf1.T_world_cam
+    R, t = T21[:3, :3], T21[:3, 3]
+    Kinv = np.linalg.inv(K)
+    return Kinv.T @ _skew(t) @ R @ Kinv
+
+
+class LocalMapper:
+    """Holds the recent-point list; every call works on the map passed in at construction.
+
+    Parameters
+    ----------
+    map_ : Map
+    K : (3, 3)
+        Undistorted camera matrix.
+    config : MappingConfig
+    local_ba : bool
+    """
+
+    def __init__(self, map_: Map, K: np.ndarray, config: MappingConfig | None = None, local_ba: bool = True):
+        self.map = map_
+        self.K = np.asarray(K, np.float64)
+        self.cfg = config if config is not None else MappingConfig()
+        self.local_ba = local_ba
+        self.recent: list[int] = []
+        self.touched: set[int] = set()  # points whose observations changed: statistics updated once per keyframe
+        self.last_ba_ms = 0.0
+        self.n_keyframes_seen = 0
+
+    # --- 1. insert ---------------------------------------------------------------------------
+    def process_keyframe(self, kf: Keyframe) -> None:
+        """Add the keyframe's observations to its points and update the covisibility graph."""
+        m = self.map
+        for idx in np.flatnonzero(kf.point_ids >= 0).tolist():
+            mp = m.points.get(int(kf.point_ids[idx]))
+            if mp is None:
+                kf.point_ids[idx] = -1
+                continue
+            if kf.id not in mp.observations:
+                m.add_observation(mp, kf, idx)
+                self.touched.add(mp.id)
+        m.update_connections(kf)
+
+    # --- 2. cull recent points ---------------------------------------------------------------
+    def cull_points(self, kf: Keyframe) -> int:
+        """ORB-SLAM ``MapPointCulling``: found/visible < 0.25, or <= 2 observers two keyframes later."""
+        m = self.map
+        keep, culled = [], 0
+        for pid in self.recent:
+            mp = m.points.get(pid)
+            if mp is None:
+                continue
+            age = kf.id - mp.first_kf
+            if mp.found_ratio < self.cfg.min_found_ratio or (age >= 2 and len(mp.observations) <= 2):
+                m.erase_point(mp)
+                culled += 1
+            elif age < 3:
+                keep.append(pid)
+        self.recent = keep
+        return culled
+
+    # --- 3. triangulate ----------------------------------------------------------------------
+    def create_points(self, kf: Keyframe) -> int:
+        """Triangulate unmatched keypoints against the best covisible keyframes (``CreateNewMapPoints``)."""
+        m, K = self.map, self.K
+        f1 = kf.features
+        sf = f1.scale_factor
+        ratio_factor = 1.5 * sf
+        neighbours = m.covisible(kf, self.cfg.triangulation_neighbours)
+        P1 = K @ kf.T_cam_world[:3]
+        O1 = kf.center
+        created = 0
+        for nb in neighbours:
+            f2 = nb.features
+            baseline = np.linalg.norm(nb.center - O1)
+            depths = self._median_depth(nb)
+            if not np.isfinite(depths) or baseline / depths < 0.01:
+                continue  # too little baseline for this neighbour's scene depth
+            F21 = fundamental_between(kf, nb, K)
+            e2 = K @ (nb.T_cam_world[:3, :3] @ O1 + nb.T_cam_world[:3, 3])
+            epi = e2[:2] / e2[2] if abs(e2[2]) > 1e-9 else None
+            i1, i2 = search_for_triangulation(f1, f2, kf.point_ids < 0, nb.point_ids < 0, F21, epi, sf)
+            if len(i1) == 0:
+                continue
+            P2 = K @ nb.T_cam_world[:3]
+            X = triangulate(P1, P2, f1.uv_un[i1], f2.uv_un[i2])
+            ok = np.isfinite(X).all(1)
+            Xs = np.where(ok[:, None], X, 0.0)
+            r1 = Xs - O1
+            r2 = Xs - nb.center
+            d1 = np.linalg.norm(r1, axis=1)
+            d2 = np.linalg.norm(r2, axis=1)
+            cos_par = (r1 * r2).sum(1) / np.maximum(d1 * d2, 1e-12)
+            ok &= (cos_par > 0) & (cos_par < 0.9998)
+            for T, ff, ii in ((kf.T_cam_world, f1, i1), (nb.T_cam_world, f2, i2)):
+                pc = Xs @ T[:3, :3].T + T[:3, 3]
+                z = pc[:, 2]
+                ok &= z > 0
+                zs = np.where(z > 1e-9, z, 1e-9)
+                u = K[0, 0] * pc[:, 0] / zs + K[0, 2]
+                v = K[1, 1] * pc[:, 1] / zs + K[1, 2]
+                e = (u - ff.uv_un[ii, 0]) ** 2 + (v - ff.uv_un[ii, 1]) ** 2
+                ok &= e <= 5.991 * sf ** (2 * ff.levels[ii])
+            # scale consistency: distance ratio must agree with the octave ratio
+            ratio_dist = d2 / np.maximum(d1, 1e-12)
+            ratio_oct = sf ** (f1.levels[i1] - f2.levels[i2]).astype(np.float64)
+            ok &= ~((ratio_dist * ratio_factor < ratio_oct) | (ratio_dist > ratio_oct * ratio_factor))
+            for j in np.flatnonzero(ok).tolist():
+                a, b = int(i1[j]), int(i2[j])
+                if kf.point_ids[a] >= 0 or nb.point_ids[b] >= 0:
+                    continue
+                mp = m.add_point(X[j], kf, a)
+                m.add_observation(mp, nb, b)
+                self.touched.add(mp.id)
+                self.recent.append(mp.id)
+                created += 1
+        return created
+
+    def _median_depth(self, kf: Keyframe) -> float:
+        ids = kf.point_ids[kf.point_ids >= 0].tolist()
+        pts = [self.map.points[i].xyz for i in ids if i in self.map.points]
+        if not pts:
+            return float("nan")
+        z = np.asarray(pts) @ kf.T_cam_world[2, :3] + kf.T_cam_world[2, 3]
+        return float(np.median(z))
+
+    # --- 4. fuse duplicates ------------------------------------------------------------------
+    def fuse(self, kf: Keyframe) -> int:
+        """Project the keyframe's points into its neighbours and merge duplicates (``SearchInNeighbors``)."""
+        m, K = self.map, self.K
+        fused = 0
+        nbs = m.covisible(kf, self.cfg.triangulation_neighbours)
+        pids = [p for p in kf.point_ids[kf.point_ids >= 0].tolist() if p in m.points]
+        for nb in nbs:
+            if not pids:
+                break
+            cand = [p for p in pids if p in m.points and nb.id not in m.points[p].observations]
+            if not cand:
+                continue
+            xyz, desc, normal, dmax, dmin = m.point_arrays(cand)
+            T = nb.T_cam_world
+            pc = xyz @ T[:3, :3].T + T[:3, 3]
+            z = pc[:, 2]
+            zs = np.where(z > 1e-9, z, 1e-9)
+            uv = np.c_[K[0, 0] * pc[:, 0] / zs + K[0, 2], K[1, 1] * pc[:, 1] / zs + K[1, 2]]
+            po = xyz - nb.center
+            dist = np.linalg.norm(po, axis=1)
+            vis = (z > 0) & (dist >= 0.8 * dmin) & (dist <= 1.2 * dmax)
+            vis &= (po * normal).sum(1) >= 0.5 * dist
+            vi = np.flatnonzero(vis)
+            if len(vi) == 0:
+                continue
+            f = nb.features
+            lv = m.predict_levels(dist[vi], dmax[vi])
+            q, c = search_by_projection(uv[vi], desc[vi], lv, f.uv_un, f.descriptors, f.levels,
+                                        3.0 * f.scale_factor**lv, max_dist=TH_LOW, ratio=1.0, level_window=(-1, 1))
+            for qq, cc in zip(q.tolist(), c.tolist()):
+                mp = m.points.get(cand[vi[qq]])
+                if mp is None:
+                    continue
+                # reprojection check at the keypoint's level (chi2 5.991)
+                du = uv[vi[qq]] - f.uv_un[cc]
+                if du @ du > 5.991 * f.scale_factor ** (2 * f.levels[cc]):
+                    continue
+                other = nb.point_ids[cc]
+                if other >= 0 and other in m.points:
+                    o = m.points[other]
+                    keep, drop = (o, mp) if len(o.observations) > len(mp.observations) else (mp, o)
+                    m.replace_point(drop, keep, update=False)
+                    self.touched.add(keep.id)
+                else:
+                    m.add_observation(mp, nb, cc)
+                    self.touched.add(mp.id)
+                fused += 1
+        for nb in nbs:
+            if nb.id in m.keyframes:
+                m.update_connections(nb)
+        m.update_connections(kf)
+        return fused
+
+    # --- 5. local BA -------------------------------------------------------------------------
+    def bundle_adjust(self, kf: Keyframe):
+        """Local BA over the keyframe and its covisible window, the gauge fixed by the oldest ones."""
+        m = self.map
+        local = [kf] + m.covisible(kf, self.cfg.ba_window - 1)
+        local_ids = {k.id for k in local}
+        point_ids = set()
+        for k in local:
+            point_ids.update(p for p in k.point_ids[k.point_ids >= 0].tolist() if p in m.points)
+        if not point_ids:
+            return None
+        fixed_counts: dict[int, int] = {}
+        obs = []
+        for p in point_ids:
+            mp = m.points[p]
+            for kid in mp.observations:
+                if kid not in local_ids and kid in m.keyframes:
+                    fixed_counts[kid] = fixed_counts.get(kid, 0) + 1
+        # ORB-SLAM fixes every keyframe outside the window that sees a local point; bounding their
+        # number keeps the factor count (and the Python cost of building it) predictable.
+        fixed_ids = sorted(fixed_counts, key=lambda k: (-fixed_counts[k], k))[: self.cfg.ba_window]
+        if len(fixed_ids) < self.cfg.ba_fixed:
+            # gauge from the oldest local keyframes when few keyframes lie outside the window
+            for k in sorted(local_ids):
+                if len(fixed_ids) >= self.cfg.ba_fixed:
+                    break
+                if k not in fixed_ids and k != kf.id:
+                    fixed_ids.append(k)
+        if 0 in local_ids and 0 not in fixed_ids:
+            fixed_ids.append(0)  # the first keyframe defines the SLAM world frame
+        all_ids = local_ids | set(fixed_ids)
+        for p in point_ids:
+            mp = m.points[p]
+            for kid, idx in mp.observations.items():
+                if kid in all_ids:
+                    f = m.keyframes[kid].features
+                    obs.append((kid, p, f.uv_un[idx, 0], f.uv_un[idx, 1], f.levels[idx]))
+        poses = {k: m.keyframes[k].T_cam_world for k in all_ids}
+        xyz = {p: m.points[p].xyz for p in point_ids}
+        t0 = time.perf_counter()
+        res = backend.local_bundle_adjust(poses, set(fixed_ids), xyz, obs, self.K,
+                                          iterations=0, first_pass_iterations=self.cfg.ba_iterations)
+        self.last_ba_ms = 1e3 * (time.perf_counter() - t0)
+        if not res.ok:
+            log.debug("local BA failed: %s", res.reason)
+            return res
+        for k, T in res.kf_poses.items():
+            if k in local_ids and k in m.keyframes:
+                m.keyframes[k].T_cam_world = np.asarray(T, np.float64)
+        for p, X in res.point_xyz.items():
+            if p in m.points:
+                m.points[p].xyz = np.asarray(X, np.float64).reshape(3)
+        for kid, p in res.outlier_observations:
+            mp = m.points.get(p)
+            kf_o = m.keyframes.get(kid)
+            if mp is not None and kf_o is not None:
+                m.erase_observation(mp, kf_o)
+        m.update_points_geometry(point_ids)
+        return res
+
+    # --- 6. cull keyframes -------------------------------------------------------------------
+    def cull_keyframes(self, kf: Keyframe) -> int:
+        """Erase covisible keyframes whose points are 90 % seen by >= 3 others at the same or finer scale."""
+        m = self.map
+        culled = 0
+        # ORB-SLAM checks every covisible keyframe; the local window is where new redundancy appears
+        for nb in m.covisible(kf, self.cfg.ba_window):
+            if nb.id == 0 or nb.id == kf.id:
+                continue
+            pids = np.flatnonzero(nb.point_ids >= 0)
+            n_pts, n_red = 0, 0
+            for idx in pids.tolist():
+                mp = m.points.get(int(nb.point_ids[idx]))
+                if mp is None:
+                    continue
+                n_pts += 1
+                if len(mp.observations) > 3:
+                    lvl = nb.features.levels[idx]
+                    n_obs = 0
+                    for kid, j in mp.observations.items():
+                        if kid == nb.id or kid not in m.keyframes:
+                            continue
+                        if m.keyframes[kid].features.levels[j] <= lvl + 1:
+                            n_obs += 1
+                            if n_obs >= 3:
+                                break
+                    if n_obs >= 3:
+                        n_red += 1
+            if n_pts and n_red > self.cfg.kf_cull_redundancy * n_pts:
+                m.erase_keyframe(nb)
+                culled += 1
+        return culled
+
+    def _flush_touched(self) -> None:
+        self.map.update_points(sorted(self.touched))
+        self.touched = set()
+
+    def run(self, kf: Keyframe) -> dict:
+        """All local-mapping steps for a new keyframe; returns counts and the BA time (ms)."""
+        self.last_ba_ms = 0.0
+        self.touched = set()
+        self.process_keyframe(kf)
+        culled = self.cull_points(kf)
+        created = self.create_points(kf)
+        self._flush_touched()
+        fused = self.fuse(kf)
+        self._flush_touched()
+        ba_ms = 0.0
+        self.n_keyframes_seen += 1
+        if self.local_ba and len(self.map.keyframes) > 2 and self.n_keyframes_seen % max(self.cfg.ba_every, 1) == 0:
+            self.bundle_adjust(kf)
+            ba_ms = self.last_ba_ms
+        kf_culled = self.cull_keyframes(kf) if len(self.map.keyframes) > 3 else 0
+        return {"culled_points": culled, "created_points": created, "fused": fused, "ba_ms": ba_ms,
+                "culled_keyframes": kf_culled}

@@ -1,0 +1,314 @@
+"""ORB features in ORB-SLAM2's way, built on OpenCV primitives.
+
+The ORB-SLAM extractor (Mur-Artal & Tardos 2017, ``ORBextractor.cc``) differs from
+``cv2.ORB_create`` in three ways that matter for tracking:
+
+1. the per-level budget is a geometric series ``n_0 (1/s)^i`` with
+   ``n_0 = N (1 - 1/s) / (1 - (1/s)^L)``, so every octave contributes;
+2. FAST runs with threshold 20, falling back to 7 in cells (30 px) where nothing fires;
+3. keypoints are spread evenly over the image (ORB-SLAM: a quadtree) rather than taken
+   by the best Harris score, which clumps them on a few textured spots.
+
+Here (2) is done by one FAST pass at the low threshold: OpenCV's FAST response is the
+largest threshold at which the pixel is still a corner, so "detected at 20" is
+"response >= 20". (3) uses a distribution grid with about one cell per wanted
+keypoint and takes keypoints round-robin by in-cell rank, which gives the quadtree's
+even spread without its recursion. Orientation is the intensity centroid
+(Rosin 1999) over a radius-15 disc; descriptors are OpenCV's rBRIEF, computed on the
+Gaussian-blurred level image by ``cv2.ORB.compute`` with the orientations given.
+"""
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+
+from geoexplore.errors import SlamError
+from geoexplore.slam.config import OrbConfig
+
+log = logging.getLogger(__name__)
+
+PATCH_SIZE = 31
+HALF_PATCH = 15
+EDGE_THRESHOLD = 19
+
+
+@dataclass(frozen=True)
+class OrbFeatures:
+    """Keypoints and descriptors of one image.
+
+    Attributes
+    ----------
+    uv : (n, 2) float64
+        Keypoint positions in level-0 pixels, as detected (distorted).
+    uv_un : (n, 2) float64
+        The same, undistorted (pixels of the undistorted camera with the same K).
+    levels : (n,) int32
+        Pyramid level (octave) of each keypoint.
+    angles : (n,) float64
+        Orientation, degrees (OpenCV convention).
+    responses : (n,) float64
+        FAST (or Harris, for the ``opencv`` method) response.
+    descriptors : (n, 32) uint8
+        rBRIEF descriptors.
+    scale_factor : float
+        Pyramid scale; level ``l`` has scale ``scale_factor ** l``.
+    """
+
+    uv: np.ndarray
+    uv_un: np.ndarray
+    levels: np.ndarray
+    angles: np.ndarray
+    responses: np.ndarray
+    descriptors: np.ndarray
+    scale_factor: float = 1.2
+
+    def __len__(self) -> int:
+        return int(self.uv.shape[0])
+
+    @staticmethod
+    def empty(scale_factor: float = 1.2) -> "OrbFeatures":
+        z2 = np.zeros((0, 2))
+        return OrbFeatures(z2, z2.copy(), np.zeros(0, np.int32), np.zeros(0), np.zeros(0),
+                           np.zeros((0, 32), np.uint8), scale_factor)
+
+
+def level_budgets(n_features: int, scale_factor: float, n_levels: int) -> np.ndarray:
+    """Per-level keypoint budget in a geometric series (ORB-SLAM2 ``ORBextractor``).
+
+    Returns
+    -------
+    (n_levels,) int
+        Sums to ``n_features``; the last level takes the rounding remainder.
+    """
+    f = 1.0 / scale_factor
+    n0 = n_features * (1 - f) / (1 - f**n_levels) if n_levels > 1 else n_features
+    out = np.zeros(n_levels, dtype=int)
+    acc = 0
+    for i in range(n_levels - 1):
+        out[i] = int(round(n0 * f**i))
+        acc += out[i]
+    out[-1] = max(n_features - acc, 0)
+    return out
+
+
+def _disc_offsets(radius: int) -> tuple[np.ndarray, np.ndarray]:
+    """Integer (dx, dy) offsets of the disc used by the intensity centroid."""
+    ys, xs = np.mgrid[-radius : radius + 1, -radius : radius + 1]
+    inside = xs**2 + ys**2 <= radius * radius + radius  # ORB-SLAM's umax disc, rounded out
+    return xs[inside].astype(np.intp), ys[inside].astype(np.intp)
+
+
+_DISC: dict = {}
+
+
+def intensity_centroid_angles(image: np.ndarray, xy: np.ndarray, radius: int = HALF_PATCH) -> np.ndarray:
+    """Orientation by the intensity centroid, ``atan2(m01, m10)`` (Rosin 1999), degrees in [0, 360).
+
+    Parameters
+    ----------
+    image : (h, w) uint8
+        Level image (not blurred).
+    xy : (n, 2) int
+        Keypoint pixels at least ``radius`` from the border.
+    """
+    if len(xy) == 0:
+        return np.zeros(0)
+    dx, dy = _DISC.get(radius) or _DISC.setdefault(radius, _disc_offsets(radius))
+    w = image.shape[1]
+    # One flat gather is much faster than 2-D fancy indexing; the moments are then two mat-vecs.
+    flat = (xy[:, 1].astype(np.intp) * w + xy[:, 0].astype(np.intp))[:, None] + (dy * w + dx)[None]
+    vals = np.ascontiguousarray(image).ravel().take(flat).astype(np.float32)
+    m10 = vals @ dx.astype(np.float32)
+    m01 = vals @ dy.astype(np.float32)
+    return np.degrees(np.arctan2(m01, m10)) % 360.0
+
+
+def _even_select(xy: np.ndarray, score: np.ndarray, n_keep: int, width: int, height: int) -> np.ndarray:
+    """Indices of up to ``n_keep`` keypoints spread evenly: best-in-cell first, then second-best, ...
+
+    The grid has about ``n_keep`` cells over the detection area, so the result has
+    roughly one keypoint per cell, like ORB-SLAM's quadtree leaves.
+    """
+    n = len(score)
+    if n <= n_keep:
+        return np.arange(n)
+    cell = max(np.sqrt(width * height / max(n_keep, 1)), 4.0)
+    nx = int(np.ceil(width / cell))
+    cid = (xy[:, 1] // cell).astype(np.int64) * nx + (xy[:, 0] // cell).astype(np.int64)
+    order = np.lexsort((-score, cid))  # by cell, best first inside each
+    c_sorted = cid[order]
+    first = np.r_[0, np.flatnonzero(np.diff(c_sorted)) + 1]
+    starts = np.repeat(first, np.diff(np.r_[first, n]))
+    rank = np.empty(n, dtype=np.int64)
+    rank[order] = np.arange(n) - starts
+    pick = np.lexsort((-score, rank))[:n_keep]
+    return np.sort(pick)
+
+
+class OrbExtractor:
+    """ORB extractor: holds the OpenCV objects and the per-level budgets.
+
+    Parameters
+    ----------
+    config : OrbConfig
+    camera : PinholeCamera, optional
+        Used to undistort keypoints; without one, ``uv_un == uv``.
+    """
+
+    def __init__(self, config: OrbConfig | None = None, camera=None):
+        import cv2
+
+        config = config if config is not None else OrbConfig()
+
+        if config.method not in ("orbslam", "opencv"):
+            raise SlamError(f"OrbConfig.method must be 'orbslam' or 'opencv', got {config.method!r}")
+        if config.n_features < 1 or config.n_levels < 1 or not config.scale_factor > 1.0:
+            raise SlamError(f"bad OrbConfig: n_features={config.n_features}, n_levels={config.n_levels}, "
+                            f"scale_factor={config.scale_factor}")
+        self.config = config
+        self.camera = camera
+        self._cv2 = cv2
+        self.budgets = level_budgets(config.n_features, config.scale_factor, config.n_levels)
+        self.scales = config.scale_factor ** np.arange(config.n_levels)
+        self._fast = cv2.FastFeatureDetector_create(config.fast_min_threshold, True)
+        self._fast_hi = cv2.FastFeatureDetector_create(config.fast_threshold, True)
+        # One-level ORB used only for rBRIEF on given keypoints (it blurs 7x7, sigma 2, as ORB-SLAM).
+        self._brief = cv2.ORB_create(nfeatures=config.n_features, scaleFactor=config.scale_factor, nlevels=1,
+                                     edgeThreshold=EDGE_THRESHOLD, patchSize=PATCH_SIZE)
+        self._plain = cv2.ORB_create(nfeatures=config.n_features, scaleFactor=config.scale_factor,
+                                     nlevels=config.n_levels, edgeThreshold=EDGE_THRESHOLD,
+                                     fastThreshold=config.fast_threshold, patchSize=PATCH_SIZE)
+
+    def pyramid(self, image: np.ndarray) -> list:
+        """Level images, each resized from the previous one (bilinear, as ORB-SLAM)."""
+        cv2 = self._cv2
+        h, w = image.shape[:2]
+        levels = [image]
+        for i in range(1, self.config.n_levels):
+            s = self.scales[i]
+            size = (int(round(w / s)), int(round(h / s)))
+            if min(size) < 2 * EDGE_THRESHOLD + 2:
+                break
+            levels.append(cv2.resize(levels[-1], size, interpolation=cv2.INTER_LINEAR))
+        return levels
+
+    def __call__(self, image: np.ndarray) -> OrbFeatures:
+        """Extract features from a (h, w) uint8 grey image (colour is converted)."""
+        img = np.asarray(image)
+        if img.ndim == 3:
+            img = self._cv2.cvtColor(img, self._cv2.COLOR_BGR2GRAY)
+        if img.ndim != 2 or img.size == 0:
+            raise SlamError(f"image must be (h, w) grey, got shape {np.asarray(image).shape}")
+        if img.dtype != np.uint8:
+            img = np.clip(img, 0, 255).astype(np.uint8)
+        if self.config.method == "opencv":
+            feats = self._extract_opencv(img)
+        else:
+            feats = self._extract_orbslam(img)
+        if self.camera is not None and self.camera.distorted and len(feats):
+            uv_un = self.camera.undistort_pixels(feats.uv)
+            feats = OrbFeatures(feats.uv, uv_un, feats.levels, feats.angles, feats.responses,
+                                feats.descriptors, feats.scale_factor)
+        return feats
+
+    def _extract_opencv(self, img) -> OrbFeatures:
+        kps, desc = self._plain.detectAndCompute(img, None)
+        if desc is None or not kps:
+            return OrbFeatures.empty(self.config.scale_factor)
+        uv = np.array([k.pt for k in kps], dtype=np.float64)
+        return OrbFeatures(uv, uv.copy(), np.array([k.octave for k in kps], np.int32),
+                           np.array([k.angle for k in kps]), np.array([k.response for k in kps]),
+                           desc, self.config.scale_factor)
+
+    def _detect_level(self, limg, border: int, n_want: int):
+        """FAST corners of one level: threshold 20, and threshold 7 in the cells where 20 finds nothing.
+
+        Reading ``KeyPoint.response`` costs a Python call per corner, so the low-threshold
+        pass runs only on the empty cells (or, when many are empty, is filtered to them by
+        position before its responses are read).
+        """
+        cv2 = self._cv2
+        cfg = self.config
+        h, w = limg.shape
+        inner = limg[border : h - border, border : w - border]
+        cs = cfg.cell_size
+        ncx, ncy = int(np.ceil((w - 2 * border) / cs)), int(np.ceil((h - 2 * border) / cs))
+        kps = self._fast_hi.detect(inner)
+        occupied = np.zeros(ncx * ncy, bool)
+        if kps:
+            p_all = cv2.KeyPoint_convert(kps)
+            occupied[(p_all[:, 1] // cs).astype(np.int64) * ncx + (p_all[:, 0] // cs).astype(np.int64)] = True
+        xy_parts, sc_parts = [], []
+        if kps:
+            xy_parts.append(cv2.KeyPoint_convert(kps).astype(np.float64))
+            sc_parts.append(np.fromiter((k.response for k in kps), np.float64, len(kps)))
+        empty = np.flatnonzero(~occupied)
+        if 0 < len(empty) <= max(4, len(occupied) // 4):
+            # few empty cells: FAST 7 on each cell's crop (3-px margin for the Bresenham ring), as ORB-SLAM
+            hi_h, hi_w = inner.shape
+            for c in empty.tolist():
+                x0, y0 = (c % ncx) * cs, (c // ncx) * cs
+                xa, ya = max(x0 - 3, 0), max(y0 - 3, 0)
+                crop = inner[ya : min(y0 + cs + 3, hi_h), xa : min(x0 + cs + 3, hi_w)]
+                if min(crop.shape) < 7:
+                    continue
+                low = self._fast.detect(crop)
+                if not low:
+                    continue
+                p = cv2.KeyPoint_convert(low).astype(np.float64) + (xa, ya)
+                keep = np.flatnonzero((p[:, 0] >= x0) & (p[:, 0] < x0 + cs) & (p[:, 1] >= y0) & (p[:, 1] < y0 + cs))
+                if len(keep):
+                    xy_parts.append(p[keep])
+                    sc_parts.append(np.fromiter((low[i].response for i in keep.tolist()), np.float64, len(keep)))
+        elif len(empty):
+            low = self._fast.detect(inner)
+            if low:
+                p = cv2.KeyPoint_convert(low)
+                cid = (p[:, 1] // cs).astype(np.int64) * ncx + (p[:, 0] // cs).astype(np.int64)
+                keep = np.flatnonzero(~occupied[cid])
+                if len(keep) > 8 * n_want:
+                    keep = keep[:: int(np.ceil(len(keep) / (8 * n_want)))]
+                if len(keep):
+                    xy_parts.append(p[keep].astype(np.float64))
+                    sc_parts.append(np.fromiter((low[i].response for i in keep.tolist()), np.float64, len(keep)))
+        if not xy_parts:
+            return np.zeros((0, 2)), np.zeros(0)
+        return np.concatenate(xy_parts) + border, np.concatenate(sc_parts)
+
+    def _extract_orbslam(self, img) -> OrbFeatures:
+        cv2 = self._cv2
+        cfg = self.config
+        out_uv, out_lv, out_ang, out_resp, out_desc = [], [], [], [], []
+        border = EDGE_THRESHOLD - 3  # FAST's 3-px ring then keeps corners >= EDGE_THRESHOLD inside
+        for lvl, limg in enumerate(self.pyramid(img)):
+            n_want = int(self.budgets[lvl])
+            h, w = limg.shape
+            if n_want <= 0:
+                continue
+            xy, score = self._detect_level(limg, border, n_want)
+            if len(xy) == 0:
+                continue
+            sel = _even_select(xy - border, score, n_want, w - 2 * border, h - 2 * border)
+            xy, score = xy[sel], score[sel]
+            ang = intensity_centroid_angles(limg, xy.astype(np.intp))
+            kp_list = [cv2.KeyPoint(float(x), float(y), float(PATCH_SIZE), float(a), float(r), 0, int(i))
+                       for i, (x, y, a, r) in enumerate(zip(xy[:, 0], xy[:, 1], ang, score))]
+            kp_out, desc = self._brief.compute(limg, kp_list)
+            if desc is None or not kp_out:
+                continue
+            idx = np.fromiter((k.class_id for k in kp_out), dtype=np.intp, count=len(kp_out))
+            # level pixel centres to level-0 pixels with the pixel-centre convention, x0 = (x + 0.5) s - 0.5,
+            # and the exact per-axis factor of the rounded level size (ORB-SLAM's x * s is biased by
+            # 0.5 (s - 1) px, 1.3 px at level 7)
+            sx, sy = img.shape[1] / w, img.shape[0] / h
+            out_uv.append((xy[idx] + 0.5) * (sx, sy) - 0.5)
+            out_lv.append(np.full(len(idx), lvl, np.int32))
+            out_ang.append(ang[idx])
+            out_resp.append(score[idx])
+            out_desc.append(desc)
+        if not out_uv:
+            return OrbFeatures.empty(cfg.scale_factor)
+        uv = np.concatenate(out_uv)
+        return OrbFeatures(uv, uv.copy(), np.concatenate(out_lv), np.concatenate(out_ang),
+                           np.concatenate(out_resp), np.concatenate(out_desc), cfg.scale_factor)

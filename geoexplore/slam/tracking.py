@@ -1,0 +1,354 @@
+"""Frame-to-map tracking (ORB-SLAM ``Tracking``): motion model, reference keyframe, local map.
+
+Functions take the map and the frame explicitly; the only state is in :class:`Frame`
+(the current image's features and matches) and in the system that calls them.
+Pose optimisation is the GTSAM back end's :func:`geoexplore.slam.backend.optimize_pose`.
+"""
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+
+from geoexplore.slam import backend
+from geoexplore.slam.config import TrackingConfig
+from geoexplore.slam.map import Keyframe, Map
+from geoexplore.slam.matching import TH_HIGH, TH_LOW, match_masked, rotation_consistent, search_by_projection
+from geoexplore.slam.orb import OrbFeatures
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class ImageBounds:
+    """Bounds of the undistorted image, pixels (ORB-SLAM ``ComputeImageBounds``)."""
+
+    min_x: float
+    max_x: float
+    min_y: float
+    max_y: float
+
+    @staticmethod
+    def of(camera) -> "ImageBounds":
+        w, h = camera.width, camera.height
+        if not camera.distorted:
+            return ImageBounds(0.0, w - 1.0, 0.0, h - 1.0)
+        t = np.linspace(0, 1, 50)
+        border = np.concatenate([np.c_[t * (w - 1), np.zeros_like(t)], np.c_[t * (w - 1), np.full_like(t, h - 1)],
+                                 np.c_[np.zeros_like(t), t * (h - 1)], np.c_[np.full_like(t, w - 1), t * (h - 1)]])
+        u = camera.undistort_pixels(border)
+        return ImageBounds(float(u[:, 0].min()), float(u[:, 0].max()), float(u[:, 1].min()), float(u[:, 1].max()))
+
+    def contains(self, uv: np.ndarray) -> np.ndarray:
+        return ((uv[:, 0] >= self.min_x) & (uv[:, 0] <= self.max_x)
+                & (uv[:, 1] >= self.min_y) & (uv[:, 1] <= self.max_y))
+
+
+class Frame:
+    """The image being tracked: features, pose estimate and map point matches.
+
+    Attributes
+    ----------
+    timestamp : float
+    features : OrbFeatures
+    T_cam_world : (4, 4) float64 or None
+    point_ids : (n,) int64
+        Matched map point per keypoint, -1 where none.
+    outlier : (n,) bool
+        Matches rejected by the last pose optimisation.
+    """
+
+    def __init__(self, timestamp: float, features: OrbFeatures):
+        self.timestamp = float(timestamp)
+        self.features = features
+        self.T_cam_world = None
+        self.point_ids = np.full(len(features), -1, np.int64)
+        self.outlier = np.zeros(len(features), bool)
+        self._tree = None
+
+    @property
+    def tree(self):
+        if self._tree is None:
+            from scipy.spatial import cKDTree
+
+            self._tree = cKDTree(self.features.uv_un if len(self.features) else np.zeros((1, 2)) + 1e9)
+        return self._tree
+
+    def matched(self) -> np.ndarray:
+        """Keypoint indices with a map point (inliers or not)."""
+        return np.flatnonzero(self.point_ids >= 0)
+
+    def n_inliers(self) -> int:
+        return int(((self.point_ids >= 0) & ~self.outlier).sum())
+
+
+def orthonormalized(T: np.ndarray) -> np.ndarray:
+    """The nearest rigid transform (SVD projection of the rotation); composed poses drift off SO(3)."""
+    U, _, Vt = np.linalg.svd(T[:3, :3])
+    R = U @ Vt
+    if np.linalg.det(R) < 0:
+        R = U @ np.diag([1.0, 1.0, -1.0]) @ Vt
+    out = np.eye(4)
+    out[:3, :3] = R
+    out[:3, 3] = T[:3, 3]
+    return out
+
+
+def project(T_cam_world: np.ndarray, xyz: np.ndarray, K: np.ndarray):
+    """Undistorted pixels (n, 2) and depths (n,) of world points."""
+    pc = xyz @ T_cam_world[:3, :3].T + T_cam_world[:3, 3]
+    z = pc[:, 2]
+    zs = np.where(z > 1e-9, z, 1e-9)
+    uv = np.c_[K[0, 0] * pc[:, 0] / zs + K[0, 2], K[1, 1] * pc[:, 1] / zs + K[1, 2]]
+    return uv, z
+
+
+def optimize_frame_pose(frame: Frame, map_: Map, K: np.ndarray, T_init: np.ndarray, cfg: TrackingConfig,
+                        min_inliers: int = 10, rounds: int | None = None):
+    """Pose-only optimisation of ``frame`` over its matches; marks outliers and drops them.
+
+    Returns
+    -------
+    backend.PoseOptResult
+    """
+    idx = frame.matched()
+    pids = frame.point_ids[idx]
+    keep = np.array([p in map_.points for p in pids.tolist()], bool) if len(pids) else np.zeros(0, bool)
+    frame.point_ids[idx[~keep]] = -1
+    idx, pids = idx[keep], pids[keep]
+    if len(idx) < min_inliers:
+        return backend.PoseOptResult(T_init, np.zeros(len(idx), bool), 0, False, f"{len(idx)} matches")
+    xyz = np.array([map_.points[p].xyz for p in pids.tolist()])
+    f = frame.features
+    T_init = orthonormalized(np.asarray(T_init, np.float64))
+    rounds = cfg.pose_rounds if rounds is None else rounds
+    res = backend.optimize_pose(T_init, xyz, f.uv_un[idx], f.levels[idx], K, rounds=rounds, chi2=cfg.chi2,
+                                scale_factor=f.scale_factor, min_inliers=min_inliers)
+    frame.outlier[:] = False
+    if res.ok:
+        frame.T_cam_world = res.T_cam_world
+        # ORB-SLAM discards outlier matches after each pose optimisation in tracking
+        frame.point_ids[idx[~res.inlier_mask]] = -1
+    return res
+
+
+def track_with_motion_model(frame: Frame, last: Frame, velocity: np.ndarray, map_: Map, K, bounds: ImageBounds,
+                            cfg: TrackingConfig):
+    """Project the last frame's points with the constant-velocity prediction and optimise.
+
+    Returns
+    -------
+    backend.PoseOptResult
+        Falsy when fewer than 20 matches (after widening the window) or 10 inliers remain.
+    """
+    T_pred = velocity @ last.T_cam_world
+    idx = np.flatnonzero((last.point_ids >= 0) & ~last.outlier)
+    pids = last.point_ids[idx]
+    alive = np.array([p in map_.points for p in pids.tolist()], bool) if len(pids) else np.zeros(0, bool)
+    idx, pids = idx[alive], pids[alive]
+    if len(pids) < cfg.min_motion_matches:
+        return backend.PoseOptResult(T_pred, np.zeros(0, bool), 0, False, "too few points in the last frame")
+    xyz, desc, _, _, _ = map_.point_arrays(pids.tolist())
+    uv, z = project(T_pred, xyz, K)
+    vis = (z > 0) & bounds.contains(uv)
+    lv = last.features.levels[idx]
+    f = frame.features
+    scale = f.scale_factor ** lv
+    n_match = 0
+    for mult in (1.0, 2.0):  # ORB-SLAM widens the window to 2 th when < 20 matches
+        frame.point_ids[:] = -1
+        q, c = search_by_projection(uv[vis], desc[vis], lv[vis], f.uv_un, f.descriptors, f.levels,
+                                    cfg.motion_search_radius * mult * scale[vis], tree=frame.tree, max_dist=TH_HIGH,
+                                    ratio=0.9, level_window=(-1, 1), angles=(last.features.angles[idx][vis], f.angles))
+        frame.point_ids[c] = pids[vis][q]
+        n_match = len(q)
+        if n_match >= cfg.min_motion_matches:
+            break
+    if n_match < cfg.min_motion_matches:
+        return backend.PoseOptResult(T_pred, np.zeros(0, bool), 0, False, f"{n_match} motion-model matches")
+    return optimize_frame_pose(frame, map_, K, T_pred, cfg, rounds=cfg.motion_pose_rounds)
+
+
+def track_reference_keyframe(frame: Frame, ref: Keyframe, map_: Map, K, T_init, cfg: TrackingConfig,
+                             ratio: float = 0.7, min_matches: int = 15):
+    """Descriptor matching against the reference keyframe's map points, then pose optimisation.
+
+    ORB-SLAM matches by bag of words here; a masked brute-force search over the keyframe's
+    keypoints that carry map points gives the same matches (slower, but it only runs when
+    the motion model fails).
+    """
+    kidx = np.flatnonzero(ref.point_ids >= 0)
+    kidx = kidx[np.array([p in map_.points for p in ref.point_ids[kidx].tolist()], bool)] if len(kidx) else kidx
+    f = frame.features
+    frame.point_ids[:] = -1
+    if len(kidx) < min_matches or len(f) < 2:
+        return backend.PoseOptResult(T_init, np.zeros(0, bool), 0, False, "reference keyframe has too few points")
+    i_kf, i_fr, _ = match_masked(ref.features.descriptors[kidx], f.descriptors, None, max_dist=TH_LOW, ratio=ratio)
+    if len(i_kf):
+        rc = rotation_consistent(ref.features.angles[kidx][i_kf], f.angles[i_fr])
+        i_kf, i_fr = i_kf[rc], i_fr[rc]
+    if len(i_kf) < min_matches:
+        return backend.PoseOptResult(T_init, np.zeros(0, bool), 0, False, f"{len(i_kf)} reference-keyframe matches")
+    frame.point_ids[i_fr] = ref.point_ids[kidx][i_kf]
+    return optimize_frame_pose(frame, map_, K, T_init, cfg)
+
+
+def local_keyframes(frame: Frame, map_: Map, max_kfs: int) -> tuple[list, Keyframe | None]:
+    """Keyframes sharing points with the frame, plus their best neighbours (ORB-SLAM ``UpdateLocalKeyFrames``).
+
+    Returns
+    -------
+    kfs : list of Keyframe
+    reference : Keyframe or None
+        The keyframe sharing most points (the new reference keyframe).
+    """
+    counts: dict[int, int] = {}
+    for pid in frame.point_ids[frame.point_ids >= 0].tolist():
+        mp = map_.points.get(pid)
+        if mp is None:
+            continue
+        for k in mp.observations:
+            counts[k] = counts.get(k, 0) + 1
+    if not counts:
+        return [], None
+    ordered = sorted(counts, key=lambda k: (-counts[k], -k))
+    ref = map_.keyframes.get(ordered[0])
+    chosen = [k for k in ordered if k in map_.keyframes][:max_kfs]
+    seen = set(chosen)
+    for k in list(chosen):
+        if len(seen) >= max_kfs:
+            break
+        for nb in map_.covisible(map_.keyframes[k], 10):
+            if nb.id not in seen:
+                seen.add(nb.id)
+                chosen.append(nb.id)
+                break
+    return [map_.keyframes[k] for k in chosen], ref
+
+
+def search_local_points(frame: Frame, kfs: list, map_: Map, K, bounds: ImageBounds, th: float = 1.0) -> int:
+    """Project the local map's points into the frame and match the unmatched ones (``SearchLocalPoints``).
+
+    Frustum test as ORB-SLAM ``isInFrustum``: in front, inside the image, distance inside the
+    point's scale-invariance range and viewing angle within 60 degrees of its mean normal.
+    Increments ``visible`` of every point that passes the test.
+
+    Returns
+    -------
+    int
+        New matches.
+    """
+    taken = set(frame.point_ids[frame.point_ids >= 0].tolist())
+    cand = []
+    for kf in kfs:
+        for p in kf.point_ids[kf.point_ids >= 0].tolist():
+            if p not in taken:
+                taken.add(p)
+                cand.append(p)
+    cand = [p for p in cand if p in map_.points]
+    if not cand or frame.T_cam_world is None:
+        return 0
+    xyz, desc, normal, dmax, dmin = map_.point_arrays(cand)
+    T = frame.T_cam_world
+    uv, z = project(T, xyz, K)
+    center = -T[:3, :3].T @ T[:3, 3]
+    po = xyz - center
+    dist = np.linalg.norm(po, axis=1)
+    view_cos = (po * normal).sum(1) / np.maximum(dist, 1e-12)
+    vis = (z > 0) & bounds.contains(uv) & (dist >= 0.8 * dmin) & (dist <= 1.2 * dmax) & (view_cos >= 0.5)
+    if not vis.any():
+        return 0
+    vi = np.flatnonzero(vis)
+    for i in vi.tolist():
+        map_.points[cand[i]].visible += 1
+    lv = map_.predict_levels(dist[vi], dmax[vi])
+    f = frame.features
+    r = np.where(view_cos[vi] > 0.998, 2.5, 4.0) * th * f.scale_factor ** lv
+    taken_kp = frame.point_ids >= 0
+    q, c = search_by_projection(uv[vi], desc[vi], lv, f.uv_un, f.descriptors, f.levels, r, tree=frame.tree,
+                                max_dist=TH_HIGH, ratio=0.8, level_window=(-1, 0), frame_taken=taken_kp)
+    frame.point_ids[c] = np.asarray(cand, np.int64)[vi][q]
+    return int(len(q))
+
+
+def track_local_map(frame: Frame, map_: Map, K, bounds: ImageBounds, cfg: TrackingConfig, th: float = 1.0):
+    """Local-map search and a second pose optimisation; updates ``found`` of inlier points.
+
+    Returns
+    -------
+    result : backend.PoseOptResult
+    reference : Keyframe or None
+    """
+    kfs, ref = local_keyframes(frame, map_, cfg.local_keyframes)
+    search_local_points(frame, kfs, map_, K, bounds, th)
+    res = optimize_frame_pose(frame, map_, K, frame.T_cam_world, cfg)
+    if res.ok:
+        for p in frame.point_ids[frame.point_ids >= 0].tolist():
+            mp = map_.points.get(p)
+            if mp is not None:
+                mp.found += 1
+    return res, ref
+
+
+def need_new_keyframe(frame: Frame, ref: Keyframe, map_: Map, n_inliers: int, frames_since_kf: int,
+                      cfg: TrackingConfig) -> bool:
+    """ORB-SLAM's monocular keyframe decision (``NeedNewKeyFrame``).
+
+    A keyframe when the frame tracks fewer than ``kf_ratio`` of the reference keyframe's
+    points (seen by >= 2 or 3 keyframes) while still tracking more than ``min_inliers_kf``;
+    ``max_frames_between_kf`` forces one, ``min_frames_between_kf`` limits the rate
+    (ORB-SLAM: local mapping idle, which here it always is between frames).
+    """
+    if ref is None:
+        return False
+    n_min_obs = 3 if len(map_.keyframes) > 2 else 2
+    n_ref = ref.n_tracked(map_, n_min_obs)
+    c1a = frames_since_kf >= cfg.max_frames_between_kf
+    c1b = frames_since_kf >= cfg.min_frames_between_kf
+    c2 = (n_inliers < cfg.kf_ratio * n_ref) and n_inliers > cfg.min_inliers_kf
+    return bool((c1a or c1b) and c2)
+
+
+def relocalize(frame: Frame, candidates: list, map_: Map, K, cfg: TrackingConfig, seed: int = 0,
+               min_inliers: int = 50):
+    """Relocalise against candidate keyframes: descriptor matches, PnP RANSAC, pose optimisation.
+
+    Returns
+    -------
+    result : backend.PoseOptResult
+        Falsy unless some candidate gives >= ``min_inliers`` inliers (ORB-SLAM: 50).
+    keyframe : Keyframe or None
+    """
+    import cv2
+
+    f = frame.features
+    best = backend.PoseOptResult(np.eye(4), np.zeros(0, bool), 0, False, "no candidate")
+    for kf in candidates:
+        kidx = np.flatnonzero(kf.point_ids >= 0)
+        kidx = kidx[np.array([p in map_.points for p in kf.point_ids[kidx].tolist()], bool)] if len(kidx) else kidx
+        if len(kidx) < 15 or len(f) < 15:
+            continue
+        i_kf, i_fr, _ = match_masked(kf.features.descriptors[kidx], f.descriptors, None, max_dist=TH_LOW, ratio=0.75)
+        if len(i_kf) < 15:
+            continue
+        pids = kf.point_ids[kidx][i_kf]
+        xyz = np.array([map_.points[p].xyz for p in pids.tolist()])
+        cv2.setRNGSeed(int(seed))
+        ok, rvec, tvec, inl = cv2.solvePnPRansac(xyz, f.uv_un[i_fr], K, None, iterationsCount=300,
+                                                 reprojectionError=5.991 ** 0.5 * 2, confidence=0.99,
+                                                 flags=cv2.SOLVEPNP_EPNP)
+        if not ok or inl is None or len(inl) < 10:
+            continue
+        T = np.eye(4)
+        T[:3, :3] = cv2.Rodrigues(rvec)[0]
+        T[:3, 3] = tvec.reshape(3)
+        frame.point_ids[:] = -1
+        frame.point_ids[i_fr] = pids
+        res = optimize_frame_pose(frame, map_, K, T, cfg)
+        if res.ok and res.n_inliers >= min_inliers:
+            return res, kf
+        if res.n_inliers > best.n_inliers:
+            best = res
+    frame.point_ids[:] = -1
+    return backend.PoseOptResult(best.T_cam_world, best.inlier_mask, best.n_inliers, False,
+                                 f"best candidate {best.n_inliers} inliers (< {min_inliers})"), None

@@ -1,0 +1,154 @@
+"""``geoexplore slam``: outputs, --evaluate, and every bad-input case of issue 4."""
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from geoexplore.cli.main import main
+from geoexplore.geometry import ARDRONE_FRONT, Trajectory
+from geoexplore.geometry.transforms import T_BODY_CAM, invert
+
+pytest.importorskip("gtsam")
+
+
+def _write_sequence(root, imgs, stamps, T_world_cam, camera=ARDRONE_FRONT):
+    from geoexplore.io.euroc_writer import (
+        image_filenames,
+        write_euroc_camera_csv,
+        write_euroc_groundtruth,
+        write_euroc_sensor_yaml,
+    )
+    from geoexplore.io.images import write_png
+
+    cam_dir = root / "mav0" / "cam0"
+    names = image_filenames(stamps)
+    for name, im in zip(names, imgs):
+        write_png(cam_dir / "data" / name, im)
+    write_euroc_camera_csv(cam_dir / "data.csv", stamps, names)
+    write_euroc_sensor_yaml(cam_dir / "sensor.yaml", camera, T_BODY_CAM, 20.0)
+    gt = Trajectory(stamps, T_world_cam @ invert(T_BODY_CAM))
+    write_euroc_groundtruth(root / "mav0" / "state_groundtruth_estimate0" / "data.csv", gt)
+    return root
+
+
+def _render_orbit(n_frames):
+    """The first frames of the room orbit (as in tests/slam/test_system.py), camera poses T_world_cam."""
+    sim_world = pytest.importorskip("geoexplore.sim.world")
+    from geoexplore.sim.patterns import PatternConfig, pattern_trajectory
+    from geoexplore.sim.renderer import make_renderer
+
+    world = sim_world.load_world("room")
+    traj = pattern_trajectory("orbit", world, PatternConfig(rate_hz=20.0))
+    renderer = make_renderer(world, ARDRONE_FRONT)
+    try:
+        poses = traj.poses_se3[:n_frames] @ T_BODY_CAM
+        imgs = [renderer.render(T).grey for T in poses]
+    finally:
+        renderer.close()
+    return traj.timestamps[:n_frames], imgs, poses
+
+
+@pytest.fixture(scope="module")
+def room_seq(tmp_path_factory):
+    stamps, imgs, poses = _render_orbit(40)
+    return _write_sequence(tmp_path_factory.mktemp("room") / "seq", imgs, stamps, poses)
+
+
+@pytest.fixture
+def small_seq(tmp_path, shared_data):
+    """The first 8 frames of the real static EuRoC sequence, as a writable copy."""
+    src = shared_data / "euroc_v101_static" / "mav0"
+    dst = tmp_path / "static" / "mav0" / "cam0"
+    (dst / "data").mkdir(parents=True)
+    rows = [r for r in (src / "cam0" / "data.csv").read_text().splitlines() if r and not r.startswith("#")][:8]
+    (dst / "data.csv").write_text("#timestamp [ns],filename\n" + "\n".join(rows) + "\n")
+    for r in rows:
+        name = r.split(",")[1].strip()
+        shutil.copy(src / "cam0" / "data" / name, dst / "data" / name)
+    shutil.copy(src / "cam0" / "sensor.yaml", dst / "sensor.yaml")
+    return tmp_path / "static", [r.split(",")[1].strip() for r in rows]
+
+
+def test_outputs_and_evaluate(room_seq, tmp_path, capsys):
+    out = tmp_path / "out"
+    assert main(["slam", str(room_seq), "--out", str(out), "--evaluate", "--seed", "1"]) == 0
+    for name in ("trajectory.txt", "keyframes.txt", "map.ply", "timing.csv", "stats.json", "evaluation.json"):
+        assert (out / name).is_file(), name
+    stats = json.loads((out / "stats.json").read_text())
+    for key in ("frames", "tracked", "lost", "keyframes", "map_points", "loops", "maps", "init_time_s",
+                "fps_excl_init"):
+        assert key in stats
+    assert stats["frames"] == 40 and stats["tracked"] >= 30
+    from geoexplore.io.ply import read_ply
+    from geoexplore.io.trajectory_files import read_tum
+
+    traj = read_tum(out / "trajectory.txt")
+    assert len(traj) == stats["tracked"]
+    assert len(read_ply(out / "map.ply")) == stats["map_points"]
+    lines = (out / "timing.csv").read_text().splitlines()
+    assert lines[0].startswith("frame,timestamp,ms,state,keyframe")
+    assert len(lines) == 41
+    ev = json.loads((out / "evaluation.json").read_text())
+    assert ev["ate"]["ape"]["rmse"] < 0.05
+    assert "ATE (Sim3) RMSE" in capsys.readouterr().out
+
+
+def test_corrupt_image_is_skipped_as_lost(small_seq, tmp_path, caplog):
+    root, names = small_seq
+    (root / "mav0/cam0/data" / names[3]).write_bytes(b"\x89PNG not really")
+    out = tmp_path / "out"
+    assert main(["slam", str(root), "--out", str(out)]) == 0
+    stats = json.loads((out / "stats.json").read_text())
+    assert stats["unreadable"] == 1 and stats["frames"] == 8
+    rows = (out / "timing.csv").read_text().splitlines()[1:]
+    assert rows[3].split(",")[3] == "lost"
+
+
+def test_missing_images_error_or_skip(small_seq, tmp_path, capsys):
+    root, names = small_seq
+    (root / "mav0/cam0/data" / names[2]).unlink()
+    (root / "mav0/cam0/data" / names[5]).unlink()
+    assert main(["slam", str(root), "--out", str(tmp_path / "a")]) == 1
+    err = capsys.readouterr().err
+    assert "2 of 8" in err and "--skip-missing" in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "a").exists()
+    assert main(["slam", str(root), "--out", str(tmp_path / "b"), "--skip-missing"]) == 0
+    stats = json.loads((tmp_path / "b" / "stats.json").read_text())
+    assert stats["frames"] == 6 and stats["missing_images"] == 2
+
+
+def test_calibration_of_wrong_shape(small_seq, tmp_path, capsys):
+    root, _ = small_seq
+    y = root / "mav0/cam0/sensor.yaml"
+    y.write_text(y.read_text().replace("intrinsics: [458.654, 457.296, 367.215, 248.375]", "intrinsics: [458.654, 1]"))
+    assert main(["slam", str(root), "--out", str(tmp_path / "o")]) == 1
+    err = capsys.readouterr().err
+    assert "intrinsics" in err and len(err.strip().splitlines()) == 1
+
+
+def test_fewer_than_two_frames(small_seq, tmp_path, capsys):
+    root, names = small_seq
+    assert main(["slam", str(root), "--out", str(tmp_path / "o"), "--max-frames", "1"]) == 1
+    assert "max-frames" in capsys.readouterr().err
+    for n in names[1:]:
+        (root / "mav0/cam0/data" / n).write_bytes(b"garbage")
+    assert main(["slam", str(root), "--out", str(tmp_path / "p")]) == 1
+    err = capsys.readouterr().err
+    assert "readable frame" in err and not (tmp_path / "p").exists()
+
+
+def test_not_a_sequence(tmp_path, capsys):
+    assert main(["slam", str(tmp_path), "--out", str(tmp_path / "o")]) == 1
+    assert "not a EuRoC" in capsys.readouterr().err
+
+
+def test_output_frame_convention(room_seq, tmp_path):
+    """trajectory.txt is in the SLAM frame: its first pose is the identity (the first keyframe)."""
+    from geoexplore.io.trajectory_files import read_tum
+
+    out = tmp_path / "o"
+    assert main(["slam", str(room_seq), "--out", str(out), "--max-frames", "25"]) == 0
+    kf = read_tum(out / "keyframes.txt")
+    assert np.allclose(kf.poses_se3[0], np.eye(4), atol=1e-6)

@@ -1,0 +1,184 @@
+"""The exploration loop: short oracle runs in the room, determinism, report files, faults, custom planners."""
+
+import json
+
+import numpy as np
+import pytest
+
+from geoexplore.errors import ExploreError, InputFormatError, SimError
+from geoexplore.explore import ExploreConfig, Explorer, run_exploration
+from geoexplore.explore.oracle import Scan
+from geoexplore.explore.report import FILES, REQUIRED_FIELDS
+from geoexplore.messages import VelocityCommand
+from geoexplore.planning.policies import make_planner, register_planner
+from geoexplore.planning.snapshot import PlanFailure
+
+SHORT = ExploreConfig(world="room", mode="oracle", max_time_s=4.0, seed=3)
+
+
+@pytest.fixture(scope="module")
+def room():
+    from geoexplore.sim import load_world
+
+    return load_world("room")
+
+
+@pytest.fixture(scope="module")
+def short_run(tmp_path_factory, room):
+    out = tmp_path_factory.mktemp("explore") / "run"
+    return run_exploration(SHORT, out_dir=out, world=room)
+
+
+def test_short_oracle_run_writes_every_file_and_field(short_run):
+    d = short_run.data
+    for k in REQUIRED_FIELDS:
+        assert k in d, k
+    assert d["terminated"] == "timeout" and not d["interrupted"]
+    assert d["sim_time_s"] == pytest.approx(4.0)
+    assert d["collisions"] == 0
+    assert 0.02 < d["coverage"] < 1.0
+    assert 0.0 < d["surface_coverage"] <= 1.0
+    assert d["ate_rmse_m"] == 0.0  # oracle mode flies by the true pose
+    assert d["path_length_m"] > 0.5  # it flew somewhere in 4 s
+    assert d["reward"] > 0
+    for f in FILES:
+        assert (short_run.out_dir / f).stat().st_size > 0, f
+    on_disk = json.loads((short_run.out_dir / "report.json").read_text())
+    assert on_disk["coverage"] == d["coverage"]
+    rows = (short_run.out_dir / "coverage.csv").read_text().splitlines()
+    assert rows[0].startswith("t_s,coverage") and len(rows) >= 5
+    cov = [float(r.split(",")[1]) for r in rows[1:]]
+    assert cov[-1] >= cov[0]  # (a free voxel may later turn occupied, so not strictly monotone)
+    gt = np.loadtxt(short_run.out_dir / "trajectory_gt.txt")
+    assert gt.shape[1] == 8 and len(gt) == 80  # 4 s at 20 Hz, TUM rows
+
+
+def test_map_files_read_back(short_run):
+    from geoexplore.io import read_ply
+    from geoexplore.mapping.octomap_bt import read_bt_counts
+
+    pts = read_ply(short_run.out_dir / "map.ply")
+    assert len(pts) == short_run.data["map"]["occupied_voxels"]
+    counts = read_bt_counts(short_run.out_dir / "map.bt")
+    assert counts is not None
+
+
+def test_same_seed_same_report_bit_for_bit(short_run, tmp_path, room):
+    again = run_exploration(SHORT, out_dir=tmp_path / "again", world=room)
+    assert again.deterministic() == short_run.deterministic()
+    for f in ("trajectory_gt.txt", "trajectory_est.txt", "coverage.csv", "map.ply"):
+        assert (tmp_path / "again" / f).read_bytes() == (short_run.out_dir / f).read_bytes(), f
+
+
+def test_refuses_to_overwrite(short_run):
+    with pytest.raises(InputFormatError, match="exists"):
+        run_exploration(SHORT, out_dir=short_run.out_dir)
+
+
+def test_config_is_validated():
+    with pytest.raises(ExploreError, match="mode"):
+        ExploreConfig(mode="lidar")
+    with pytest.raises(ExploreError, match="real-life"):
+        ExploreConfig(mode="oracle", real_life=True)
+    with pytest.raises(ExploreError, match="seed"):
+        ExploreConfig(seed=-1)
+    with pytest.raises(ExploreError, match="max_time_s"):
+        ExploreConfig(max_time_s=float("nan"))
+
+
+def test_unknown_world_is_a_clear_error():
+    with pytest.raises(SimError, match="unknown world 'atlantis'"):
+        Explorer(ExploreConfig(world="atlantis", mode="oracle"))
+
+
+def test_unknown_policy_is_a_clear_error():
+    from geoexplore.errors import PlanningError
+
+    with pytest.raises(PlanningError, match="unknown planner"):
+        Explorer(ExploreConfig(mode="oracle", policy="teleport"))
+
+
+class Spinner:
+    """A user planner: turn on the spot, never plan a path (a Planner by protocol)."""
+
+    name = "spinner"
+
+    def __init__(self):
+        self.calls = 0
+
+    def plan(self, snapshot):
+        self.calls += 1
+        assert snapshot.omega is not None and snapshot.map.resolution == 0.1
+        return VelocityCommand(yaw_rate=0.8)
+
+
+def test_custom_planner_plugged_in_by_registry(room):
+    register_planner("spinner-test", lambda config: Spinner(), overwrite=True)
+    planner = make_planner("spinner-test")
+    rep = run_exploration(ExploreConfig(world="room", mode="oracle", max_time_s=2.0), planner=planner, world=room)
+    assert rep.data["policy"] == "spinner"
+    assert planner.calls >= 39  # a reactive (command) planner is asked every step
+    assert rep.data["path_length_m"] < 0.05  # it only turned
+    assert rep.data["coverage"] > 0.02
+
+
+class Hopeless:
+    name = "hopeless"
+
+    def plan(self, snapshot):
+        return PlanFailure("this planner never finds a path")
+
+
+def test_no_reachable_frontier_ends_stuck_with_a_report(tmp_path, room):
+    cfg = ExploreConfig(world="room", mode="oracle", max_time_s=30.0, stuck_after_s=1.5)
+    rep = run_exploration(cfg, planner=Hopeless(), out_dir=tmp_path / "stuck", world=room)
+    assert rep.data["terminated"] == "stuck"
+    assert "never finds a path" in rep.data["reason"]
+    assert rep.data["sim_time_s"] < 3.0
+    assert (tmp_path / "stuck" / "report.json").exists()
+
+
+def test_ctrl_c_writes_the_report_so_far(tmp_path, room):
+    def interrupt(info):
+        if info.stamp >= 1.0:
+            raise KeyboardInterrupt
+
+    rep = run_exploration(ExploreConfig(world="room", mode="oracle", max_time_s=30.0), out_dir=tmp_path / "int",
+                          on_step=interrupt, world=room)
+    assert rep.data["interrupted"] and rep.data["terminated"] == "timeout"
+    assert "interrupted" in rep.data["reason"]
+    assert rep.data["sim_time_s"] == pytest.approx(1.0)
+    assert (tmp_path / "int" / "report.json").exists()
+
+
+def test_nan_and_outside_points_are_dropped_and_counted(room):
+    ex = Explorer(ExploreConfig(world="room", mode="oracle", max_time_s=1.0), world=room)
+    pts = np.array([[0.0, 0.0, 1.0], [np.nan, 0.0, 1.0], [0.0, 0.0, 4.5], [1.0, 1.0, np.inf], [2.0, 0.5, 1.5]])
+    ex._insert(Scan(pts, np.array([-0.5, 0.0, 1.0]), 0.0))
+    assert ex.points_dropped_nan == 2
+    assert ex.points_dropped_outside == 1
+    assert ex.points_inserted == 2
+    assert ex.map.count_occupied() >= 1
+
+
+def test_slam_that_never_initialises_ends_no_init(room):
+    # the bound is shorter than the two-view initialisation needs, so it cannot succeed in time
+    cfg = ExploreConfig(world="room", mode="slam", max_time_s=5.0, no_init_after_s=0.1)
+    rep = run_exploration(cfg, world=room)
+    assert rep.data["terminated"] == "no_init"
+    assert "after 0.1 s" in rep.data["reason"]
+    assert rep.data["sim_time_s"] < 0.5
+
+
+@pytest.mark.slow
+def test_oracle_room_target(tmp_path):
+    rep = run_exploration(ExploreConfig(world="room", mode="oracle", max_time_s=120.0, seed=11))
+    assert rep.data["coverage"] >= 0.95
+    assert rep.data["collisions"] == 0
+
+
+@pytest.mark.slow
+def test_oracle_testworld_target(tmp_path):
+    rep = run_exploration(ExploreConfig(world="testworld", mode="oracle", max_time_s=900.0, seed=11))
+    assert rep.data["coverage"] >= 0.90
+    assert rep.data["collisions"] == 0

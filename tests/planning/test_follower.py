@@ -1,0 +1,144 @@
+"""PathFollower in a tiny kinematic integration (VelocityCommand semantics, written here: no sim import)."""
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from geoexplore.errors import PlanningError
+from geoexplore.planning.follower import FollowerConfig, FollowerMode, PathFollower
+from geoexplore.planning.snapshot import Path, TrackingStatus
+
+DT = 0.05
+
+
+def pose(p, yaw):
+    c, s = np.cos(yaw), np.sin(yaw)
+    T = np.eye(4)
+    T[:3, :3] = [[c, -s, 0], [s, c, 0], [0, 0, 1]]
+    T[:3, 3] = p
+    return T
+
+
+def integrate(p, yaw, cmd, dt=DT):
+    """Body-frame (vx, vy, vz, yaw_rate) applied for dt: x forward, y left, z up; yaw about world z."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    v = np.array([c * cmd.vx - s * cmd.vy, s * cmd.vx + c * cmd.vy, cmd.vz])
+    return p + dt * v, yaw + dt * cmd.yaw_rate, v
+
+
+def fly(follower, p, yaw, steps, flags=lambda k, p: (False, TrackingStatus.OK)):
+    log = []
+    for k in range(steps):
+        colliding, tracking = flags(k, p)
+        cmd = follower.command(k * DT, pose(p, yaw), colliding=colliding, tracking=tracking)
+        p, yaw, v = integrate(p, yaw, cmd)
+        log.append((p.copy(), yaw, cmd, v))
+        if follower.done and follower.mode == FollowerMode.IDLE and k > 0 and not colliding:
+            break
+    return p, yaw, log
+
+
+def assert_within_limits(cfg, cmd):
+    assert np.hypot(cmd.vx, cmd.vy) <= cfg.v_max + 1e-9
+    assert abs(cmd.vz) <= cfg.vz_max + 1e-9
+    speed = np.sqrt(cmd.vx**2 + cmd.vy**2 + cmd.vz**2)
+    assert abs(cmd.yaw_rate) <= min(cfg.yaw_rate_max, cfg.yaw_rate_hover + cfg.yaw_per_speed * speed) + 1e-9
+
+
+def test_reaches_the_goal_and_yaws_toward_travel():
+    cfg = FollowerConfig()
+    f = PathFollower(cfg)
+    W = np.array([[0, 0, 1.0], [4, 0, 1.0], [4, 3, 2.0]])
+    f.set_path(Path(W, [0.0, np.pi / 2, np.pi / 2]))
+    p, yaw, log = fly(f, np.array([0.0, 0.0, 1.0]), -np.pi / 2, 800)  # starts facing away from travel
+    assert f.done and np.linalg.norm(p - W[-1]) <= cfg.goal_tolerance + 0.05
+    assert f.needs_replan
+    assert abs((yaw - np.pi / 2 + np.pi) % (2 * np.pi) - np.pi) < 0.35  # arrives facing the goal yaw
+    for _, _, cmd, _ in log:
+        assert_within_limits(cfg, cmd)
+    # it turned while translating, never in place: every turning step moves
+    speeds = np.array([np.linalg.norm(v) for *_, v in log])
+    rates = np.array([abs(c.yaw_rate) for _, _, c, _ in log])
+    assert np.all(speeds[rates > cfg.yaw_rate_hover + 1e-9] > 0.05)
+    # the path is followed: no point strays far from the polyline
+    pts = np.array([q for q, *_ in log])
+    dist = np.min([np.linalg.norm(np.cross(pts - a, (b - a) / np.linalg.norm(b - a)), axis=1)
+                   for a, b in zip(W[:-1], W[1:])], axis=0)
+    assert dist.max() < 0.15  # corners are not cut (the carrot never passes a vertex)
+
+
+def test_collision_stops_then_backs_off_along_the_last_motion():
+    cfg = FollowerConfig()
+    f = PathFollower(cfg)
+    f.set_path(Path(np.array([[0, 0, 1.0], [6, 0, 1.0]]), [0.0, 0.0]))
+    p, yaw, _ = fly(f, np.array([0.0, 0.0, 1.0]), 0.0, 60)  # flying +x
+    hit_at = p.copy()
+    cmd = f.command(100.0, pose(p, yaw), colliding=True)
+    assert (cmd.vx, cmd.vy, cmd.vz) == (0.0, 0.0, 0.0) and f.mode == FollowerMode.BACKOFF
+    t = 100.0
+    for _ in range(200):
+        t += DT
+        cmd = f.command(t, pose(p, yaw), colliding=np.linalg.norm(p - hit_at) < 0.1)
+        assert_within_limits(cfg, cmd)
+        p, yaw, v = integrate(p, yaw, cmd)
+        if f.mode != FollowerMode.BACKOFF:
+            break
+        assert v[0] <= 1e-9  # reversing: back along -x
+    assert f.mode == FollowerMode.IDLE and f.needs_replan and f.done
+    assert hit_at[0] - p[0] >= cfg.backoff_distance - 0.05
+
+
+def test_lost_tracking_slows_and_retraces_until_relocalised():
+    cfg = FollowerConfig()
+    f = PathFollower(cfg)
+    f.set_path(Path(np.array([[0, 0, 1.0], [3, 0, 1.0], [3, 3, 1.0]]), [0.0, np.pi / 2, np.pi / 2]))
+    p, yaw, log = fly(f, np.array([0.0, 0.0, 1.0]), 0.0, 110)
+    assert p[1] > 0.3  # past the corner
+    lost_at = p.copy()
+    t = 200.0
+    speeds = []
+    for _ in range(60):
+        t += DT
+        cmd = f.command(t, pose(p, yaw), tracking=TrackingStatus.LOST)
+        assert_within_limits(cfg, cmd)
+        p, yaw, v = integrate(p, yaw, cmd)
+        speeds.append(np.linalg.norm(v))
+    assert f.mode == FollowerMode.RETRACE
+    assert max(speeds) <= cfg.lost_speed + 1e-9
+    assert p[1] < lost_at[1] - 0.3  # went back along where it came from
+    cmd = f.command(t + DT, pose(p, yaw), tracking=TrackingStatus.OK)
+    assert f.mode == FollowerMode.IDLE and f.needs_replan
+
+
+def test_bad_inputs():
+    with pytest.raises(PlanningError, match="cruise_speed"):
+        FollowerConfig(cruise_speed=2.0, v_max=1.5)
+    f = PathFollower()
+    with pytest.raises(PlanningError):
+        f.set_path(np.zeros((2, 3)))
+    f.command(1.0, np.eye(4))
+    with pytest.raises(PlanningError, match="back in time"):
+        f.command(0.5, np.eye(4))
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.lists(st.tuples(st.floats(-5, 5), st.floats(-5, 5), st.floats(0.3, 3)), min_size=2, max_size=5),
+       st.floats(-np.pi, np.pi), st.lists(st.sampled_from(["ok", "lost", "bump"]), min_size=30, max_size=30),
+       st.floats(0.3, 1.5))
+def test_commands_never_exceed_the_limits(waypoints, yaw0, events, cruise):
+    cfg = FollowerConfig(cruise_speed=min(cruise, 1.5))
+    f = PathFollower(cfg)
+    W = np.array(waypoints)
+    f.set_path(Path(W, np.zeros(len(W))))
+    p, yaw = W[0] + 0.1, yaw0
+    prev = None
+    for k in range(120):
+        e = events[k % len(events)] if k > 20 else "ok"
+        cmd = f.command(k * DT, pose(p, yaw), colliding=e == "bump",
+                        tracking=TrackingStatus.LOST if e == "lost" else TrackingStatus.OK)
+        assert_within_limits(cfg, cmd)
+        p, yaw, v = integrate(p, yaw, cmd)
+        if prev is not None and e == "ok" and f.mode == FollowerMode.FOLLOW:
+            assert np.linalg.norm(v - prev) <= cfg.a_max * DT + 1e-6 or np.linalg.norm(v) < 1e-12
+        prev = v

@@ -1,0 +1,206 @@
+"""Planner protocol, factory and the gain / nearest / random policies on real maps and frontiers."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+from conftest import ROOM, room_boxes, scanned_map
+
+from geoexplore.errors import PlanningError
+from geoexplore.mapping.frontiers import Frontier, FrontierTracker
+from geoexplore.mapping.viewpoints import Viewpoint
+from geoexplore.messages import VelocityCommand
+from geoexplore.planning.policies import (
+    GainPlanner,
+    Planner,
+    PolicyConfig,
+    available_planners,
+    make_planner,
+    register_planner,
+)
+from geoexplore.planning.rrt_star import RRTStarConfig
+from geoexplore.planning.snapshot import Path, PlanFailure, PlannerSnapshot
+
+CFG = PolicyConfig(rrt=RRTStarConfig(time_budget_s=None))
+START = np.array([1.5, 1.5, 1.0])
+
+
+def pose(p, yaw=0.0):
+    T = np.eye(4)
+    c, s = np.cos(yaw), np.sin(yaw)
+    T[:3, :3] = [[c, -s, 0], [s, c, 0], [0, 0, 1]]
+    T[:3, 3] = p
+    return T
+
+
+def frontier(fid, vp_positions, gains=None, yaw=0.0):
+    """A hand-made frontier cluster with the given viewpoints (its voxels sit next to the first)."""
+    gains = gains or [10] * len(vp_positions)
+    vps = tuple(Viewpoint(np.asarray(p, float), yaw, g) for p, g in zip(vp_positions, gains))
+    c = np.asarray(vp_positions[0], float) + (0.5, 0, 0)
+    keys = np.floor(c / 0.1).astype(np.int64)[None]
+    return Frontier(fid, keys, (keys + 0.5) * 0.1, c, vps)
+
+
+def snap(m, p=START, frontiers=(), yaw=0.0, **kw):
+    return PlannerSnapshot(0.0, pose(p, yaw), m.snapshot(), ROOM, frontiers=frontiers, **kw)
+
+
+@pytest.fixture(scope="module")
+def open_room():
+    origins = [(1.5, 1.5, 1.0), (6.5, 6.5, 2.0), (6.5, 1.5, 1.0), (1.5, 6.5, 2.0), (4.0, 4.0, 3.0)]
+    return scanned_map(room_boxes(wall=False), origins, n_rays=12000)
+
+
+def test_registry_and_custom_planner():
+    assert {"gain", "nearest", "random"} <= set(available_planners())
+    with pytest.raises(PlanningError, match="available: .*gain"):
+        make_planner("no-such-policy")
+
+    class Hover:
+        name = "hover-test"
+
+        def plan(self, snapshot):
+            return VelocityCommand.hover()
+
+    register_planner("hover-test", lambda config: Hover(), overwrite=True)
+    p = make_planner("hover-test")
+    assert isinstance(p, Planner)
+    assert p.plan(None) == VelocityCommand()
+    with pytest.raises(PlanningError, match="already registered"):
+        register_planner("hover-test", lambda config: Hover())
+    register_planner("broken-test", lambda config: object(), overwrite=True)
+    with pytest.raises(PlanningError, match="no plan"):
+        make_planner("broken-test")
+    with pytest.raises(PlanningError, match="seed"):
+        PolicyConfig(seed=0)
+
+
+def test_snapshot_is_immutable(open_room):
+    s = snap(open_room, points=np.ones((4, 3)))
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        s.colliding = True
+    with pytest.raises(ValueError):
+        s.T_world_body[0, 3] = 5.0
+    with pytest.raises(ValueError):
+        s.points[0, 0] = 1.0
+    np.testing.assert_allclose(s.position, START)
+    with pytest.raises(PlanningError, match="Cuboid"):
+        PlannerSnapshot(0.0, np.eye(4), open_room, omega=((0, 0, 0), (1, 1, 1)))
+
+
+def test_no_frontiers_is_an_explicit_failure(open_room):
+    r = make_planner("nearest", CFG).plan(snap(open_room))
+    assert isinstance(r, PlanFailure) and not r and "no frontier" in r.reason
+
+
+def test_nearest_tries_the_next_frontier_when_the_first_is_unplannable(room_map):
+    fs = (frontier(1, [(3.95, 1.6, 1.0)]),  # nearest, but inside the wall: no path
+          frontier(2, [(6.5, 1.5, 1.0)]),  # behind the wall: RRT* goes around
+          frontier(3, [(1.5, 7.0, 3.0)]))
+    planner = make_planner("nearest", CFG)
+    r = planner.plan(snap(room_map, frontiers=fs))
+    assert isinstance(r, Path) and r.frontier_id == 2
+    np.testing.assert_allclose(r.goal, (6.5, 1.5, 1.0), atol=0.06)
+    assert planner.checker.is_path_valid(r.waypoints)
+
+
+def test_gain_weighs_gain_against_time(open_room):
+    near_small = frontier(1, [(2.5, 1.5, 1.0)], gains=[5])
+    far_big = frontier(2, [(6.5, 6.5, 1.0)], gains=[400])
+    far_small = frontier(3, [(6.5, 1.5, 1.0)], gains=[5])
+    planner = make_planner("gain", CFG)
+    r = planner.plan(snap(open_room, frontiers=(near_small, far_big, far_small)))
+    assert r.frontier_id == 2  # 400 / (7.1 m / 1.5 m/s) beats 5 / (1 m / 1.5 m/s)
+    # the score is the FUEL ratio with the planned path length
+    expected = 400 / (r.length / CFG.v_max + 0.0 / CFG.yaw_rate_max)
+    assert r.info["score"] == pytest.approx(expected)
+    r2 = make_planner("gain", CFG).plan(snap(open_room, frontiers=(near_small, far_small)))
+    assert r2.frontier_id == 1
+
+
+def test_yaw_change_costs_time(open_room):
+    ahead = frontier(1, [(3.5, 1.5, 1.0)], gains=[20], yaw=0.0)
+    behind = frontier(2, [(3.5, 1.5, 1.0)], gains=[20], yaw=np.pi)
+    g = GainPlanner(CFG)
+    s = snap(open_room, yaw=0.0, frontiers=(behind, ahead))
+    ranked = g.rank(s, g.candidates(s))
+    assert ranked[0].frontier_id == 1 and ranked[0].key > ranked[1].key
+
+
+def test_keeps_the_path_while_valid_and_replans_when_it_is_not(open_room, room_map):
+    fs = (frontier(7, [(6.5, 1.5, 1.0)]),)
+    planner = make_planner("nearest", CFG)
+    first = planner.plan(snap(open_room, frontiers=fs))
+    assert first.info["method"] == "straight"
+    assert planner.plan(snap(open_room, p=(2.0, 1.5, 1.0), frontiers=fs)) is first  # still valid: kept
+    # a wall now stands across it (the map with the wall): replanned around it
+    second = planner.plan(snap(room_map, p=(2.0, 1.5, 1.0), frontiers=fs))
+    assert second is not first and second.info["method"] == "rrt*"
+    # the frontier disappears (no frontier with its id or near its centroid): replanned elsewhere
+    other = (frontier(8, [(1.5, 6.5, 2.0)]),)
+    third = planner.plan(snap(room_map, p=(2.0, 1.5, 1.0), frontiers=other))
+    assert third.frontier_id == 8
+    # colliding: never keep the path
+    assert planner.plan(snap(room_map, p=(2.0, 1.5, 1.0), frontiers=other, colliding=True)) is not third
+
+
+def test_a_frontier_with_a_new_id_near_the_old_centroid_counts_as_the_same(open_room):
+    planner = make_planner("nearest", CFG)
+    first = planner.plan(snap(open_room, frontiers=(frontier(1, [(6.5, 1.5, 1.0)]),)))
+    renamed = (frontier(99, [(6.4, 1.6, 1.0)]),)  # the cluster shrank and got a new id
+    assert planner.plan(snap(open_room, p=(2.0, 1.5, 1.0), frontiers=renamed)) is first
+
+
+def test_with_real_frontiers_and_viewpoints():
+    m = scanned_map(room_boxes(), [(1.5, 1.5, 1.0)], n_rays=3000)
+    ft = FrontierTracker()
+    ft.update(m)
+    fs = ft.frontiers
+    assert len(fs) > 0
+    for name in ("gain", "nearest"):
+        planner = make_planner(name, CFG)
+        r = planner.plan(snap(m, frontiers=fs))
+        assert isinstance(r, Path), r
+        target = [f for f in fs if f.id == r.frontier_id][0]
+        assert any(np.linalg.norm(v.position - r.goal) <= 0.06 for v in target.viewpoints)
+        assert planner.checker.is_path_valid(r.waypoints)
+
+
+def test_random_walk_is_seeded_and_valid(open_room):
+    a = make_planner("random", PolicyConfig(seed=5)).plan(snap(open_room))
+    b = make_planner("random", PolicyConfig(seed=5)).plan(snap(open_room))
+    c = make_planner("random", PolicyConfig(seed=6)).plan(snap(open_room))
+    np.testing.assert_array_equal(a.waypoints, b.waypoints)
+    assert not np.array_equal(a.waypoints, c.waypoints)
+    planner = make_planner("random", PolicyConfig(seed=5))
+    r = planner.plan(snap(open_room))
+    assert planner.checker.is_path_valid(r.waypoints) and r.frontier_id is None
+
+
+def test_the_documented_custom_planner_works(room_map):
+    """The example of docs/planning.md: a user planner reusing FrontierPlanner's checker and RRT*."""
+    from geoexplore.planning import FrontierPlanner
+
+    class LargestFrontier:
+        name = "largest"
+
+        def __init__(self, config=None):
+            self.helper = FrontierPlanner(config or PolicyConfig())
+
+        def plan(self, snapshot):
+            if not snapshot.frontiers:
+                return VelocityCommand(vx=0.2, yaw_rate=0.2)
+            checker = self.helper.bind(snapshot)
+            f = max(snapshot.frontiers, key=lambda f: f.size)
+            for vp in f.viewpoints:
+                path = self.helper.plan_to(checker, snapshot.position, vp.position, vp.yaw, f.id)
+                if path:
+                    return path
+            return PlanFailure(f"largest frontier {f.id} is unreachable")
+
+    register_planner("largest-test", lambda config: LargestFrontier(config), overwrite=True)
+    planner = make_planner("largest-test", CFG)
+    assert planner.plan(snap(room_map)) == VelocityCommand(vx=0.2, yaw_rate=0.2)
+    r = planner.plan(snap(room_map, frontiers=(frontier(4, [(6.5, 1.5, 1.0)]),)))
+    assert isinstance(r, Path) and r.frontier_id == 4

@@ -1,0 +1,104 @@
+"""End to end: the SLAM system on a rendered orbit that revisits its start, with and without loop closing.
+
+The LoopCloser is wired after local mapping here, in the test, until geoexplore.slam.system calls it itself
+(one call per new keyframe after ``LocalMapper.run``).
+"""
+
+import numpy as np
+import pytest
+
+pytestmark = pytest.mark.slow
+
+
+def run_orbit(with_loops: bool):
+    from geoexplore.geometry import ARDRONE_FRONT, umeyama
+    from geoexplore.geometry.transforms import T_BODY_CAM
+    from geoexplore.sim import load_world, make_renderer
+    from geoexplore.sim.patterns import PatternConfig, pattern_trajectory
+    from geoexplore.slam.config import SlamConfig
+    from geoexplore.slam.loop_closing import LoopCloser, LoopConfig
+    from geoexplore.slam.system import Slam
+
+    world = load_world("room")
+    traj = pattern_trajectory("orbit", world, PatternConfig(speed=0.5, rate_hz=20.0))
+    n = len(traj.timestamps)
+    idx = np.r_[np.arange(n), np.arange(n // 4)]  # one and a quarter laps: the start is seen again
+    T_wc = traj.poses_se3[idx] @ T_BODY_CAM
+    stamps = np.arange(len(idx)) / 20.0
+    renderer = make_renderer(world, ARDRONE_FRONT)
+    slam = Slam(ARDRONE_FRONT, SlamConfig(seed=0))
+    wired = {"map": None}
+    closed = []
+
+    def wire():
+        closer = LoopCloser(slam.map, slam.K, LoopConfig(), parent_of=lambda k: slam._kf_parent.get(k))
+        run = slam.mapper.run
+
+        def run_and_close(kf):
+            out = run(kf)
+            res = closer.process(kf)
+            if res:
+                closed.append(res)
+            return out
+
+        slam.mapper.run = run_and_close
+        wired["map"] = slam.map
+
+    reloc_err = []
+    try:
+        for t, T in zip(stamps, T_wc):
+            if with_loops and wired["map"] is not slam.map:
+                wire()
+            slam.track(renderer.render(T).grey, float(t))
+        tr = slam.trajectory()
+        gt = {round(float(t), 4): T[:3, 3] for t, T in zip(stamps, T_wc)}
+        P = tr.positions_xyz
+        Q = np.array([gt[round(float(t), 4)] for t in tr.timestamps])
+        S = umeyama(P, Q)
+        e = np.linalg.norm(S.apply(P) - Q, axis=1)
+        if with_loops:
+            reloc_err = relocalise_in_saved_map(slam, renderer, T_wc[::150], S)
+    finally:
+        renderer.close()
+    return float(np.sqrt((e**2).mean())), closed, slam.stats(), traj.path_length, reloc_err
+
+
+def relocalise_in_saved_map(slam, renderer, poses, S_world_slam, tmp_dir=None):
+    """Save the map, load it, and relocalise rendered views against the loaded (frozen) map."""
+    import tempfile
+    from pathlib import Path
+
+    from geoexplore.slam.map_io import database_for_map, load_map, save_map
+    from geoexplore.slam.relocalization import relocalize
+
+    with tempfile.TemporaryDirectory() as d:
+        path = save_map(Path(d) / "map.npz", slam.map, slam.K)
+        m, meta = load_map(path)
+    assert len(m.keyframes) == len(slam.map.keyframes) and len(m.points) == len(slam.map.points)
+    db = database_for_map(m)
+    errs = []
+    for i, T in enumerate(poses):
+        f = slam.extractor(renderer.render(T).grey)
+        res = relocalize(f, m, db, meta["K"], seed=i)
+        if not res:
+            errs.append(np.inf)
+            continue
+        c_slam = np.linalg.inv(res.T_cam_world)[:3, 3]
+        errs.append(float(np.linalg.norm(S_world_slam.apply(c_slam[None])[0] - T[:3, 3])))
+    return errs
+
+
+def test_orbit_closes_its_loop_and_the_ate_drops():
+    ate_on, closed, stats, length, reloc_err = run_orbit(True)
+    ate_off, _, _, _, _ = run_orbit(False)
+    print(f"ATE loop closing on {ate_on:.4f} m, off {ate_off:.4f} m, path {length:.1f} m; loops "
+          f"{[(r.kf_id, r.loop_kf_id, round(r.S_cur_loop.s, 4), r.n_matches) for r in closed]}; "
+          f"relocalisation errors {np.round(reloc_err, 4).tolist()} m; {stats}")
+    assert len(closed) >= 1
+    assert closed[0].loop_kf_id < 10  # matched against the start of the orbit
+    assert stats["tracked"] >= 0.95 * (stats["frames"] - stats["init_frame"])
+    assert ate_on <= 0.01 * length
+    assert ate_on < ate_off
+    # views along the orbit relocalise in the saved and reloaded map, within 5 cm of the truth
+    assert len(reloc_err) >= 4 and np.mean(np.isfinite(reloc_err)) >= 0.75
+    assert np.median(reloc_err) < 0.05

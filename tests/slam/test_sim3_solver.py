@@ -1,0 +1,90 @@
+"""Sim3Solver: recovers known similarities between two cameras from matched map points with outliers."""
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy.spatial.transform import Rotation
+
+from geoexplore.errors import GeoexploreError
+from geoexplore.geometry import Sim3, rotation_angle
+from geoexplore.slam.sim3_solver import estimate_sim3
+
+K = np.array([[400.0, 0.0, 320.0], [0.0, 400.0, 180.0], [0.0, 0.0, 1.0]])
+
+
+def proj(P):
+    return np.column_stack([K[0, 0] * P[:, 0] / P[:, 2] + K[0, 2], K[1, 1] * P[:, 1] / P[:, 2] + K[1, 2]])
+
+
+def scene(rng, S12: Sim3, n=120, outlier_frac=0.3, noise_px=0.5):
+    """Points in camera 1 in front of it, mapped into camera 2 by S12^-1 (so P1 = S12(P2))."""
+    for _ in range(50):
+        P1 = rng.uniform([-2, -1.5, 3], [2, 1.5, 7], (n, 3))
+        P2 = S12.inverse().apply(P1)
+        if (P2[:, 2] > 0.5).all():
+            break
+    else:
+        pytest.skip("sampled transform puts the scene behind camera 2")
+    uv1 = proj(P1) + rng.normal(size=(n, 2)) * noise_px
+    uv2 = proj(P2) + rng.normal(size=(n, 2)) * noise_px
+    out = rng.random(n) < outlier_frac
+    perm = rng.permutation(np.flatnonzero(out))
+    P2 = P2.copy()
+    P2[out] = P2[perm] + rng.normal(size=(len(perm), 3)) * 0.5  # wrong associations
+    uv2 = uv2.copy()
+    uv2[out] = uv2[perm]
+    lv = np.zeros(n, int)
+    return P1, P2, uv1, uv2, lv, out
+
+
+def check(res, S12, tol_s=0.02, tol_deg=0.5, tol_t=0.05):
+    assert res.ok, res.reason
+    assert abs(res.S12.s / S12.s - 1) < tol_s
+    assert np.degrees(rotation_angle(res.S12.R @ S12.R.T)) < tol_deg
+    assert np.linalg.norm(res.S12.t - S12.t) < tol_t * max(1.0, np.linalg.norm(S12.t))
+
+
+def test_sim3_solver_recovers_scale_drift_with_outliers():
+    rng = np.random.default_rng(0)
+    S12 = Sim3(0.6, Rotation.from_rotvec([0.05, 0.4, -0.1]).as_matrix(), np.array([0.3, -0.1, 0.5]))
+    P1, P2, uv1, uv2, lv, out = scene(rng, S12)
+    res = estimate_sim3(P1, P2, uv1, uv2, lv, lv, K, rng=rng)
+    check(res, S12)
+    assert not res.inlier_mask[out].any()
+    assert res.inlier_mask[~out].mean() > 0.9
+
+
+@settings(max_examples=25, deadline=None)
+@given(s=st.floats(0.3, 3.0), rv=st.tuples(*[st.floats(-0.5, 0.5)] * 3), t=st.tuples(*[st.floats(-1, 1)] * 3),
+       seed=st.integers(0, 2**31 - 1))
+def test_sim3_solver_recovers_random_similarities(s, rv, t, seed):
+    rng = np.random.default_rng(seed)
+    S12 = Sim3(s, Rotation.from_rotvec(rv).as_matrix(), np.array(t))
+    P1, P2, uv1, uv2, lv, out = scene(rng, S12, n=80, outlier_frac=0.25, noise_px=0.0)
+    res = estimate_sim3(P1, P2, uv1, uv2, lv, lv, K, rng=rng)
+    check(res, S12, tol_s=1e-6, tol_deg=1e-4, tol_t=1e-6)
+
+
+def test_sim3_solver_fails_cleanly():
+    rng = np.random.default_rng(1)
+    S12 = Sim3(1.0, np.eye(3), np.zeros(3))
+    P1, P2, uv1, uv2, lv, _ = scene(rng, S12, n=10, outlier_frac=0.0)
+    res = estimate_sim3(P1, P2, uv1, uv2, lv, lv, K, rng=rng)
+    assert not res and "matches" in res.reason
+    # all wrong associations: no hypothesis gathers 20 inliers
+    P1, P2, uv1, uv2, lv, _ = scene(rng, S12, n=60, outlier_frac=0.0)
+    perm = rng.permutation(60)
+    res = estimate_sim3(P1, P2[perm] + 1.0, uv1, uv2[perm], lv, lv, K, rng=rng)
+    assert not res and "inliers" in res.reason
+    with pytest.raises(GeoexploreError):
+        estimate_sim3(P1, P2[:-1], uv1, uv2, lv, lv, K)
+
+
+def test_sim3_solver_is_deterministic_for_a_seed():
+    S12 = Sim3(1.3, Rotation.from_rotvec([0.1, -0.2, 0.0]).as_matrix(), np.array([0.2, 0.0, -0.3]))
+    P1, P2, uv1, uv2, lv, _ = scene(np.random.default_rng(2), S12)
+    a = estimate_sim3(P1, P2, uv1, uv2, lv, lv, K, rng=5)
+    b = estimate_sim3(P1, P2, uv1, uv2, lv, lv, K, rng=5)
+    np.testing.assert_array_equal(a.S12.matrix(), b.S12.matrix())
+    np.testing.assert_array_equal(a.inlier_mask, b.inlier_mask)

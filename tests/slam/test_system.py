@@ -1,0 +1,163 @@
+"""The Slam system end to end on rendered sequences (geoexplore.sim) and on real static data."""
+
+import numpy as np
+import pytest
+
+from geoexplore.errors import SlamError
+from geoexplore.geometry import ARDRONE_FRONT, Trajectory, umeyama
+from geoexplore.geometry.transforms import T_BODY_CAM
+from geoexplore.slam.config import SlamConfig
+from geoexplore.slam.system import Slam, TrackResult
+from geoexplore.slam.timing import STAGES
+
+pytest.importorskip("gtsam")
+
+
+def render_orbit(n_frames, world_name="room", rate=20.0):
+    sim_world = pytest.importorskip("geoexplore.sim.world")
+    from geoexplore.sim.patterns import PatternConfig, pattern_trajectory
+    from geoexplore.sim.renderer import make_renderer
+
+    world = sim_world.load_world(world_name)
+    traj = pattern_trajectory("orbit", world, PatternConfig(rate_hz=rate))
+    n = min(n_frames, len(traj))
+    renderer = make_renderer(world, ARDRONE_FRONT)
+    try:
+        poses = traj.poses_se3[:n] @ T_BODY_CAM
+        imgs = np.array([renderer.render(T).grey for T in poses])
+    finally:
+        renderer.close()
+    return traj.timestamps[:n], imgs, poses
+
+
+@pytest.fixture(scope="module")
+def room60():
+    return render_orbit(60)
+
+
+def run(imgs, stamps, config=None, hook=None):
+    slam = Slam(ARDRONE_FRONT, config or SlamConfig())
+    results = []
+    for i, (t, im) in enumerate(zip(stamps, imgs)):
+        if hook is not None:
+            im = hook(i, im)
+        results.append(slam.track(im, t))
+    return slam, results
+
+
+def ate(traj: Trajectory, stamps, poses_gt):
+    idx = np.searchsorted(stamps, traj.timestamps)
+    gt = poses_gt[idx, :3, 3]
+    S = umeyama(traj.positions_xyz, gt, with_scale=True)
+    return float(np.sqrt(np.mean(np.sum((S.apply(traj.positions_xyz) - gt) ** 2, axis=1))))
+
+
+def test_room_orbit_tracks_accurately(room60):
+    stamps, imgs, poses = room60
+    slam, results = run(imgs, stamps)
+    states = [r.state for r in results]
+    first = states.index("ok")
+    assert first < 20, "initialisation should happen within a second of orbit"
+    after = states[first + 1:]
+    assert np.mean([s in ("ok", "relocalized") for s in after]) >= 0.95
+    assert results[first].is_keyframe
+    traj = slam.trajectory()
+    assert len(traj) == sum(r.tracked for r in results)
+    path = Trajectory(stamps, poses).subset(np.searchsorted(stamps, traj.timestamps)).path_length
+    e = ate(traj, stamps, poses)
+    assert e < 0.05 and e < 0.01 * path, f"ATE {e:.4f} m over {path:.2f} m"
+    # the SLAM world is the first keyframe's camera frame
+    kft = slam.keyframe_trajectory()
+    assert np.allclose(kft.poses_se3[0], np.eye(4), atol=1e-9)
+    assert len(kft) >= 3
+    pts = slam.map_points()
+    assert pts.ndim == 2 and pts.shape[1] == 3 and len(pts) > 300
+    tm = slam.timings()
+    assert len(tm) == len(imgs) and set(STAGES) <= set(tm[-1].stages)
+    assert all(t.total >= sum(v for k, v in t.stages.items()) - 1e-6 for t in tm)
+    st = slam.stats()
+    for key in ("frames", "tracked", "lost", "keyframes", "map_points", "loops", "maps", "init_time_s",
+                "fps_excl_init"):
+        assert key in st
+    # a tracked result carries a rigid pose
+    r = results[-1]
+    assert isinstance(r, TrackResult) and r.T_world_cam.shape == (4, 4)
+    assert np.allclose(r.T_world_cam[:3, :3] @ r.T_world_cam[:3, :3].T, np.eye(3), atol=1e-6)
+
+
+def _blackout(i, im):
+    if 30 <= i < 33:
+        return np.zeros_like(im)
+    if i == 33:
+        return np.full_like(im, 255)
+    return im
+
+
+def test_black_and_saturated_frames_lost_then_recover(room60):
+    stamps, imgs, poses = room60
+    slam, results = run(imgs[:48], stamps[:48], hook=_blackout)
+    states = [r.state for r in results]
+    assert all(s == "lost" for s in states[30:34]), states[28:36]
+    assert all(results[i].T_world_cam is None for i in range(30, 34))
+    assert any(s in ("relocalized", "ok") for s in states[34:]), states[34:]
+    assert states[-1] in ("ok", "relocalized")
+    assert slam.stats()["maps"] == 1
+
+
+def test_seeded_run_is_reproducible(room60):
+    stamps, imgs, _ = room60
+    a, ra = run(imgs[:40], stamps[:40], SlamConfig(seed=3), hook=_blackout)
+    b, rb = run(imgs[:40], stamps[:40], SlamConfig(seed=3), hook=_blackout)
+    assert [r.state for r in ra] == [r.state for r in rb]
+    assert np.array_equal(a.trajectory().poses_se3, b.trajectory().poses_se3)
+    assert np.array_equal(a.map_points(), b.map_points())
+
+
+def test_wrong_image_size_is_a_clear_error():
+    slam = Slam(ARDRONE_FRONT)
+    with pytest.raises(SlamError, match="360, 640"):
+        slam.track(np.zeros((100, 100), np.uint8), 0.0)
+    with pytest.raises(SlamError, match="PinholeCamera"):
+        Slam("not a camera")
+
+
+def test_textureless_frames_never_initialise():
+    slam = Slam(ARDRONE_FRONT)
+    for i in range(5):
+        r = slam.track(np.full((360, 640), 128, np.uint8), i * 0.05)
+        assert r.state == "not_initialized" and r.T_world_cam is None
+    assert len(slam.trajectory()) == 0 and slam.map_points().shape == (0, 3)
+
+
+def test_static_real_camera_does_not_initialise(shared_data):
+    """EuRoC V1_01 with the MAV standing still: no bogus map, no crash."""
+    from geoexplore.io.sequences import open_sequence
+
+    seq = open_sequence(shared_data / "euroc_v101_static")
+    slam = Slam(seq.camera)
+    for i in range(0, len(seq), 2):  # every other frame: 2.5 mm of GT motion in 4.7 s either way
+        r = slam.track(seq.image(i), float(seq.timestamps[i]))
+        assert r.state == "not_initialized"
+    assert slam.stats()["keyframes"] == 0 and len(slam.map_points()) == 0
+
+
+@pytest.mark.slow
+def test_full_room_orbit_targets():
+    """Issue 4 targets on the room orbit: >= 95 % tracked, ATE <= 1 % and <= 5 cm, cloud median <= 5 cm."""
+    from geoexplore.eval.cloud import cloud_accuracy
+    from geoexplore.sim.world import load_world
+
+    stamps, imgs, poses = render_orbit(10**6)
+    slam, results = run(imgs, stamps)
+    states = [r.state for r in results]
+    first = states.index("ok")
+    assert np.mean([s in ("ok", "relocalized") for s in states[first + 1:]]) >= 0.95
+    traj = slam.trajectory()
+    path = Trajectory(stamps, poses).path_length
+    e = ate(traj, stamps, poses)
+    assert e <= 0.05 and e <= 0.01 * path
+    idx = np.searchsorted(stamps, traj.timestamps)
+    S = umeyama(traj.positions_xyz, poses[idx, :3, 3], with_scale=True)
+    gt_cloud = load_world("room").ground_truth_cloud(200000, seed=0)
+    acc = cloud_accuracy(slam.map_points(), gt_cloud, alignment=S)
+    assert acc.stats.median <= 0.05, acc.as_dict()
