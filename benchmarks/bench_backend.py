@@ -108,7 +108,8 @@ def pose_with_projection_factors(T0, P, uv, lv, pin, rounds=4):
 
 # ---------------------------------------------------------------------------------------------------
 def ba_problem(nk, n, rng):
-    P = rng.uniform([-4, -3, 4], [4, 3, 10], (n, 3))
+    # the cameras move 0.3 m per keyframe along x and turn slowly: spread the points along with them
+    P = rng.uniform([-4, -3, 4], [4 + 0.3 * max(nk - 10, 0), 3, 10], (n, 3))
     poses = {i: invert(make_T(Rotation.from_rotvec([0, 0.03 * i, 0]).as_matrix(), [0.3 * i, 0.02 * i, 0]))
              for i in range(nk)}
     obs = []

@@ -78,8 +78,9 @@ def main(argv=None) -> int:
         print("|---|---|---|---|---|---|---|---|---|---|---|")
         for r in rows:
             if r["world"] == world:
-                print(f"| {r['policy']} | {r['seed']} | {100 * r['coverage']:.1f} % | {100 * r['surface_coverage']:.1f} % "
-                      f"| {r['collisions']} | {fmt(r['t90'])} | {fmt(r['t95'])} | {r['path_length_m']:.1f} "
+                print(f"| {r['policy']} | {r['seed']} | {100 * r['coverage']:.1f} % "
+                      f"| {100 * r['surface_coverage']:.1f} % | {r['collisions']} | {fmt(r['t90'])} "
+                      f"| {fmt(r['t95'])} | {r['path_length_m']:.1f} "
                       f"| {fmt(r['rtf'], '.2f')} | {fmt(r['replan_ms'], '.0f')} | {r['terminated']} |")
         print()
     if "gain" in args.policies and "nearest" in args.policies:

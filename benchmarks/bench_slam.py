@@ -96,7 +96,7 @@ def run_geoexplore(seq, images, downscale, extractor, seed):
 def run_peer(peer_python, peer_dir, seq_dir, vocab, settings, out):
     cmd = [peer_python, str(Path(peer_dir) / "run_orbslam.py"), "--seq", str(seq_dir), "--settings", str(settings),
            "--vocab", str(vocab), "--out", str(out)]
-    subprocess.run(cmd, check=True)
+    subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     import json
 
     s = json.loads((Path(out) / "summary.json").read_text())
@@ -129,6 +129,7 @@ def main(argv=None):
           "| ATE % of path | keyframes | loops |")
     print("|---|---|---|---|---|---|---|---|---|---|")
     splits = []
+    first_fps, first_ate = {}, {}
     for sd in seqs:
         seq = open_sequence(sd)
         n = len(seq) if args.max_frames is None else min(len(seq), args.max_frames)
@@ -147,12 +148,18 @@ def main(argv=None):
                       f"| {100 * med['ate']:.2f} cm | {100 * med['ate'] / med['path']:.2f} % | {med['keyframes']:.0f} "
                       f"| {med['loops']:.0f} |", flush=True)
                 splits.append((seq.name, ex, ds, rows[0]["split"]))
+                first_fps.setdefault(seq.name, med["fps"])
+                first_ate.setdefault(seq.name, med["ate"])
         if args.peer_python and args.peer_vocab and args.peer_settings:
             rows = [run_peer(args.peer_python, args.peer_dir, sd, args.peer_vocab, args.peer_settings,
                              Path(tempfile.mkdtemp()) / "peer") for _ in range(args.runs)]
             med = {k: float(np.median([r[k] for r in rows])) for k in ("fps", "tracked", "ate")}
             print(f"| {seq.name} | ORB-SLAM3 | - | 1.0 | {med['fps']:.1f} | {100 * med['tracked']:.1f} % "
                   f"| {100 * med['ate']:.2f} cm | | | |")
+            ours = [r for r in splits if r[0] == seq.name]
+            if ours:
+                print(f"| {seq.name} | ratio geoexplore / ORB-SLAM3 (first row) | | | "
+                      f"{first_fps[seq.name] / med['fps']:.2f} x | | {first_ate[seq.name] / med['ate']:.2f} x | | | |")
         else:
             print(f"| {seq.name} | ORB-SLAM3 | - | 1.0 | not run (no --peer-python); the peer's README reports "
                   "87 FPS at 640x360, 99.6 % tracked, 1.4 cm on a 30 m loop | | | | | |")

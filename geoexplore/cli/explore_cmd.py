@@ -4,7 +4,7 @@ import sys
 
 #: Default --max-time per mode, simulated seconds: slam runs the Python ORB SLAM on every frame (a few
 #: frames per wall second on 2 cores), so its default keeps the plain ``geoexplore explore`` to minutes.
-DEFAULT_MAX_TIME = {"slam": 40.0, "oracle": 240.0}
+DEFAULT_MAX_TIME = {"slam": 80.0, "oracle": 240.0}
 
 
 def add_parser(sub):
@@ -24,11 +24,11 @@ def add_parser(sub):
     p.add_argument("--policy", choices=["gain", "nearest", "random"], default="gain",
                    help="goal selection: gain (FUEL-style, default), nearest (Yamauchi), random (walk)")
     p.add_argument("--seed", type=int, default=0, help="seed of every random choice (default 0)")
+    defaults = ", ".join(f"{v:g} in {k} mode" for k, v in DEFAULT_MAX_TIME.items())
     p.add_argument("--max-time", type=float, default=None, metavar="SIM_SECONDS",
-                   help="simulated seconds before a timeout (default: %s)"
-                        % ", ".join(f"{v:g} in {k} mode" for k, v in DEFAULT_MAX_TIME.items()))
+                   help=f"simulated seconds before a timeout (default: {defaults})")
     p.add_argument("--out", default=None, metavar="DIR",
-                   help="run directory (default runs/explore-<world>[-<mode>]-<seed>)")
+                   help="run directory (default runs/explore-<world>[-oracle][-rl]-<seed>)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing run directory")
     p.add_argument("--renderer", choices=["auto", "gl", "ray"], default="auto", help="camera renderer backend")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")

@@ -155,6 +155,7 @@ class Explorer:
         self._fail_since = None
         self._empty_since = None
         self._last_failure = ""
+        self._failed = False
         self._last_points = np.zeros((0, 3))
         self._est = self.world.start_pose.copy() if self.slam is None else None
         self._last_est = self.world.start_pose.copy()
@@ -271,8 +272,9 @@ class Explorer:
                 cmd = self.follower.command(t, T_ctrl, True, TrackingStatus.OK)
         else:
             busy = self.follower.mode in (FollowerMode.BACKOFF, FollowerMode.RETRACE) or status == TrackingStatus.LOST
-            need = (self.follower.needs_replan or (self.follower.done and self._planner_cmd is None)
-                    or t + 1e-9 >= self._next_replan)
+            # after a failure only the periodic check asks again (a failing replan can cost several RRT* runs)
+            idle = self.follower.done and self._planner_cmd is None and not self._failed
+            need = self.follower.needs_replan or idle or t + 1e-9 >= self._next_replan
             if need and not busy and not colliding:
                 self._replan(t, T_ctrl, colliding, status)
             cmd_f = self.follower.command(t, T_ctrl, colliding, status)
@@ -331,11 +333,14 @@ class Explorer:
         return T
 
     def _look_around(self):
+        """What to do without a plan: turn (oracle); in slam mode fly the small closed square of the
+        initialisation again, because turning in place loses monocular tracking and hovering makes
+        no new keyframes, so the map (and with it the planner) would never get new input."""
         from geoexplore.messages import VelocityCommand
 
         if self.slam is None:
             return VelocityCommand(yaw_rate=self.config.look_around_rate)
-        return VelocityCommand.hover()
+        return self._init_command(self.stamp)
 
     # ------------------------------------------------------------------ slam
     def _slam_step(self, t, T_true, nav, p_dr) -> str:
@@ -409,6 +414,7 @@ class Explorer:
         self.replan_wall_s.append(time.perf_counter() - w0)
         self.n_replans += 1
         self._next_replan = t + self.config.replan_period_s
+        self._failed = not isinstance(res, (Path, VelocityCommand))
         if isinstance(res, Path):
             if res is not self._last_path or self.follower.done or self.follower.needs_replan:
                 self.follower.set_path(res)

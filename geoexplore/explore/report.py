@@ -187,7 +187,11 @@ def plot_coverage(rows, title: str = "") -> bytes:
 
 
 def plot_topdown(occ_map, omega, gt_xyz, est_xyz, title: str = "") -> bytes:
-    """PNG bytes: occupied voxels seen from above (shaded by count), known free area, flown paths."""
+    """PNG bytes: occupied voxels seen from above (shaded by count), known free area, flown paths.
+
+    Occupied voxels within 0.3 m of Ω's floor and ceiling are left out, so the floor and the
+    ceiling do not hide the obstacles at flight height.
+    """
     fig = _figure(6.4, 6.0)
     ax = fig.add_subplot(1, 1, 1)
     res = occ_map.resolution
@@ -196,6 +200,7 @@ def plot_topdown(occ_map, omega, gt_xyz, est_xyz, title: str = "") -> bytes:
     ny = max(1, int(round((hi[1] - lo[1]) / res)))
     free = occ_map.free_centers()
     occ = occ_map.occupied_centers()
+    occ = occ[(occ[:, 2] > lo[2] + 0.3) & (occ[:, 2] < hi[2] - 0.3)]
     ext = (lo[0], hi[0], lo[1], hi[1])
     if len(free):
         H, _, _ = np.histogram2d(free[:, 0], free[:, 1], bins=(nx, ny), range=((lo[0], hi[0]), (lo[1], hi[1])))

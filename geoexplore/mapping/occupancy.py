@@ -545,15 +545,19 @@ class OccupancyMap(_MapView):
         o = o.astype(np.float32).astype(np.float64)
         res = self._res
         inv = 1.0 / res
-        d = P - o
-        L = np.sqrt(np.einsum("ij,ij->i", d, d))
+        # ranges and truncated ends in float32, as OctoMap's computeUpdate does with point3d
+        P32 = P.astype(np.float32)
+        o32 = o.astype(np.float32)
+        d32 = P32 - o32
+        L = np.sqrt((d32[:, 0] * d32[:, 0] + d32[:, 1] * d32[:, 1] + d32[:, 2] * d32[:, 2]).astype(np.float64))
         if max_range is not None and max_range > 0:
             beyond = L > max_range
         else:
             beyond = np.zeros(P.shape[0], bool)
         ends = P.copy()
         if beyond.any():
-            ends[beyond] = o + d[beyond] / L[beyond, None] * float(np.float32(max_range))
+            unit = d32[beyond] / L[beyond, None].astype(np.float32)
+            ends[beyond] = (o32 + unit * np.float32(max_range)).astype(np.float64)
         kend = np.floor(P * inv).astype(np.int64)  # P is float32-exact already
         inside = np.all((kend >= self._kmin) & (kend <= self._kmax), axis=1)
         outside = ~beyond & ~inside

@@ -146,13 +146,18 @@ def trace_scan(starts, ends, end_occ, first, res, inv_res, half_res, kmin, kmax,
             continue  # same cell: no free space (OctoMap returns an empty ray)
         if rx < 0 or rx > R0 or ry < 0 or ry > R1 or rz < 0 or rz > R2:
             continue
-        dx = ex_ - sx_
-        dy = ey_ - sy_
-        dz = ez_ - sz_
-        length = np.sqrt(dx * dx + dy * dy + dz * dz)
-        dx /= length
-        dy /= length
-        dz /= length
+        # direction and length in float32 as OctoMap's point3d arithmetic does (computeRayKeys),
+        # so ties between voxel borders break the same way; borders and tMax in double, as there
+        fdx = np.float32(ex_) - np.float32(sx_)
+        fdy = np.float32(ey_) - np.float32(sy_)
+        fdz = np.float32(ez_) - np.float32(sz_)
+        flen = np.float32(np.sqrt(np.float64(fdx * fdx + fdy * fdy + fdz * fdz)))
+        if flen <= 0:
+            continue
+        dx = np.float64(fdx / flen)
+        dy = np.float64(fdy / flen)
+        dz = np.float64(fdz / flen)
+        length = np.float64(flen)
         # step, tMax (distance to the first border), tDelta (distance between borders) per axis
         stx = 1 if dx > 0.0 else (-1 if dx < 0.0 else 0)
         sty = 1 if dy > 0.0 else (-1 if dy < 0.0 else 0)

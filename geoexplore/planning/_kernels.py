@@ -17,7 +17,7 @@ NEEDS_FCL = 2
 
 @njit(cache=True)
 def prefilter_segment(p, q, step, lo, hi, near, near_key_lo, cell_voxels,
-                      unk, unk_key_lo, inv_res, use_unknown, unknown_everywhere, drone, r2, h2, probes):
+                      unk, unk_key_lo, inv_res, use_unknown, unknown_everywhere, drone, r2, h2, probes, rp2):
     """Cheap tests of the samples along p -> q (both ends included, at most ``step`` apart).
 
     Parameters
@@ -42,6 +42,9 @@ def prefilter_segment(p, q, step, lo, hi, near, near_key_lo, cell_voxels,
         Squared body radius (the drone's own ball is free) and squared unknown horizon.
     probes : (m, 3) float64
         Offsets from the body centre whose voxels must all be known (row 0 is the centre itself).
+    rp2 : float
+        Squared radius around the drone inside which the probes other than the centre are not
+        tested (a forward camera cannot see beside and above its own position).
 
     Returns
     -------
@@ -71,8 +74,8 @@ def prefilter_segment(p, q, step, lo, hi, near, near_key_lo, cell_voxels,
                 for j in range(probes.shape[0]):
                     px, py, pz = x + probes[j, 0], y + probes[j, 1], z + probes[j, 2]
                     e0, e1, e2 = px - drone[0], py - drone[1], pz - drone[2]
-                    if j > 0 and e0 * e0 + e1 * e1 + e2 * e2 <= r2:
-                        continue  # inside the drone's own ball: free
+                    if j > 0 and e0 * e0 + e1 * e1 + e2 * e2 <= rp2:
+                        continue  # next to the drone: unobservable by its camera, and it is there
                     kx = int(np.floor(px * inv_res)) - unk_key_lo[0]
                     ky = int(np.floor(py * inv_res)) - unk_key_lo[1]
                     kz = int(np.floor(pz * inv_res)) - unk_key_lo[2]

@@ -67,6 +67,8 @@ class CollisionConfig:
         Within the horizon, the voxels at the body centre and at 14 points on a sphere of this
         radius around it (the 6 axis and 8 diagonal directions) must all be known, metres.
         Default: the body radius. 0 tests the centre only (for very sparse monocular maps).
+        Probe points within ``radius + unknown_clearance`` of the drone are exempt: its forward
+        camera cannot see beside or above its own position.
     """
 
     radius: float = 0.25
@@ -132,6 +134,9 @@ class CollisionChecker:
         dirs = [(1, 0, 0), (-1, 0, 0), (0, 1, 0), (0, -1, 0), (0, 0, 1), (0, 0, -1)]
         dirs += [(x / 3**0.5, y / 3**0.5, z / 3**0.5) for x in g for y in g for z in g]
         self._probes = np.vstack([np.zeros((1, 3)), rc * np.array(dirs)]) if rc > 0 else np.zeros((1, 3))
+        # probes within radius + clearance of the drone are not tested: its forward camera never sees
+        # beside or above its own position, so without this it could never leave a fresh start
+        self._probe_exempt2 = (self.config.radius + rc) ** 2
 
     # ------------------------------------------------------------------ map binding
     def update(self, map_view, drone_position, map_version=None) -> CollisionChecker:
@@ -261,7 +266,7 @@ class CollisionChecker:
         return prefilter_segment(p, q, cfg.check_resolution, self._lo, self._hi, self._near, self._near_lo,
                                  self._cell_voxels, self._unk, self._unk_lo, 1.0 / self._resolution,
                                  cfg.unknown_is_obstacle, h is None, self._drone, cfg.radius**2,
-                                 0.0 if h is None else h * h, self._probes)
+                                 0.0 if h is None else h * h, self._probes, self._probe_exempt2)
 
     # ------------------------------------------------------------------ fcl
     def _build_chunk(self, cidx: tuple):

@@ -109,13 +109,13 @@ class PolicyConfig:
     v_max: float = 1.5
     yaw_rate_max: float = 1.0
     max_candidates: int = 6
-    viewpoints_per_frontier: int = 2
+    viewpoints_per_frontier: int = 5
     goal_reached: float = 0.3
     frontier_match: float = 1.0
     max_visits: int = 2
     random_step: tuple = (0.5, 2.5)
     min_time_cost: float = 1.0
-    switch_factor: float | None = 2.0
+    switch_factor: float | None = None
     tour_frontiers: int = 0
 
     def __post_init__(self):
@@ -160,8 +160,8 @@ class Candidate:
 class FrontierPlanner:
     """Shared machinery of the frontier policies: checker cache, replanning rule, RRT* fallback.
 
-    Subclasses implement :meth:`score` (one number per candidate viewpoint, larger is better) and may
-override :meth:`choose`.
+    Subclasses implement :meth:`score` (one number per candidate viewpoint, larger is better)
+    and may override :meth:`choose`.
     """
 
     name = "frontier"
@@ -173,11 +173,24 @@ override :meth:`choose`.
         self._target_centroid: np.ndarray | None = None
         self._runs = 0
         self._visits: list[list] = []  # [position, count] of reached goals
-        self.last_info: dict = {}
+        self._invalidated = False
 
     def invalidate(self) -> None:
-        """Forget the current path: the next :meth:`plan` chooses a new goal (e.g. after a back-off)."""
-        self.current = None
+        """Drop the current path: the next :meth:`plan` chooses a new goal (e.g. after a back-off).
+
+        The path is kept until then, so that :meth:`plan` can still tell whether its goal was
+        reached (goals reached ``max_visits`` times are not chosen again).
+        """
+        self._invalidated = True
+
+    def _check_reached(self, snapshot: PlannerSnapshot) -> None:
+        """Count a visit when the drone is at the current goal, and drop an invalidated path."""
+        cur = self.current
+        if cur is not None and np.linalg.norm(cur.goal - snapshot.position) <= self.config.goal_reached:
+            self._note_visit(cur.goal)
+            self.current = None
+        if self._invalidated:
+            self.current, self._invalidated = None, False
 
     # -------------------------------------------------------------- helpers
     def _rrt_config(self):
@@ -232,7 +245,6 @@ override :meth:`choose`.
             return False
         rest = self._remaining(snapshot.position)
         if rest is None:
-            self._note_visit(self.current.goal)
             return False
         if not self._frontier_alive(snapshot):
             log.debug("replan: frontier %s disappeared", self.current.frontier_id)
@@ -304,6 +316,7 @@ override :meth:`choose`.
 
     def plan(self, snapshot: PlannerSnapshot) -> PlanResult:
         checker = self.bind(snapshot)
+        self._check_reached(snapshot)
         if self._still_good(snapshot, checker):
             return self.current
         return self._choose_new(snapshot, checker)
@@ -368,6 +381,7 @@ class GainPlanner(FrontierPlanner):
 
     def plan(self, snapshot: PlannerSnapshot) -> PlanResult:
         checker = self.bind(snapshot)
+        self._check_reached(snapshot)
         if not self._still_good(snapshot, checker):
             return self._choose_new(snapshot, checker)
         factor = self.config.switch_factor
@@ -449,6 +463,7 @@ class RandomWalkPlanner(FrontierPlanner):
 
     def plan(self, snapshot: PlannerSnapshot) -> PlanResult:
         checker = self.bind(snapshot)
+        self._check_reached(snapshot)
         if self._still_good(snapshot, checker):
             return self.current
         self.current = None

@@ -12,6 +12,8 @@ convention: with window x = u + 0.5 at pixel centres,
 Textures are a mipmapped ``sampler2DArray`` (one layer per material) sampled
 once per fragment, trilinearly (llvmpipe spends about 5 ms of CPU per
 full-frame texture lookup, so one lookup is what keeps 150 frames/s).
+Closed worlds are drawn with back faces culled and small objects first
+(:func:`draw_order`), so the early depth test skips most hidden fragments.
 Every OpenGL object belongs to one renderer instance and is released by
 :meth:`GLRenderer.close`; nothing GL lives at module scope.
 """

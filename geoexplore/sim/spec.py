@@ -19,7 +19,7 @@ raises :class:`SimError` naming the offending field (``objects[2].size``).
 The built-in worlds are specs too (:mod:`geoexplore.sim.builtin_worlds`).
 """
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -178,9 +178,11 @@ def _num(value, where: str, positive: bool = False, nonneg: bool = False) -> flo
     return float(value)
 
 
-def _int(value, where: str, minimum: int = 0) -> int:
+def _int(value, where: str, minimum: int = 0, maximum: int | None = None) -> int:
     if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
         raise SimError(f"{where}: expected an integer >= {minimum}, got {value!r}")
+    if maximum is not None and value > maximum:
+        raise SimError(f"{where}: expected an integer <= {maximum}, got {value!r}")
     return int(value)
 
 
@@ -195,13 +197,13 @@ def _parse_object(d, where: str, base_seed: int, index: int, base_dir: Path):
     if not isinstance(d, dict):
         raise SimError(f"{where}: expected a mapping with a 'type', got {type(d).__name__}")
     kind = d.get("type")
-    if kind not in _OBJECT_FIELDS:
+    if not isinstance(kind, str) or kind not in _OBJECT_FIELDS:
         raise SimError(f"{where}.type: expected one of {', '.join(sorted(_OBJECT_FIELDS))}, got {kind!r}")
     required, optional = _OBJECT_FIELDS[kind]
     missing = sorted(required - set(d))
     if missing:
         raise SimError(f"{where}.{missing[0]}: required for a {kind}")
-    unknown = sorted(set(d) - required - optional - {"type"})
+    unknown = sorted(str(k) for k in d if k not in required | optional | {"type"})
     if unknown:
         raise SimError(f"{where}.{unknown[0]}: unknown field for a {kind}")
     seed = _int(d.get("seed", base_seed * 1000 + index), f"{where}.seed")
@@ -224,7 +226,7 @@ def _parse_object(d, where: str, base_seed: int, index: int, base_dir: Path):
             _num(d["height"], f"{where}.height", positive=True),
             _num(d["radius"], f"{where}.radius", positive=True),
             None if rt is None else _num(rt, f"{where}.radius_top", nonneg=True),
-            _int(d.get("segments", 24), f"{where}.segments", minimum=3),
+            _int(d.get("segments", 24), f"{where}.segments", minimum=3, maximum=1024),
             _texture(d, where, "bark"),
             seed,
         )
@@ -283,7 +285,7 @@ def parse_spec(data, source: str = "<spec>", base_dir=None) -> WorldSpec:
 def _parse_spec(data, base: Path) -> WorldSpec:
     if not isinstance(data, dict):
         raise SimError(f"expected a mapping at the top level, got {type(data).__name__}")
-    unknown = sorted(set(data) - _TOP_FIELDS)
+    unknown = sorted(str(k) for k in data if k not in _TOP_FIELDS)
     if unknown:
         raise SimError(f"{unknown[0]}: unknown top-level field (valid: {', '.join(sorted(_TOP_FIELDS))})")
     name = data.get("name", "world")
@@ -345,5 +347,4 @@ def load_spec_file(path) -> WorldSpec:
     except Exception as exc:  # json.JSONDecodeError, yaml.YAMLError: both carry a position
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise SimError(f"{path}: not valid {path.suffix.lstrip('.').upper()}: {first}") from None
-    spec = parse_spec(data, source=str(path), base_dir=path.parent)
-    return spec.__class__(**{**spec.__dict__, "source": str(path)})
+    return replace(parse_spec(data, source=str(path), base_dir=path.parent), source=str(path))

@@ -15,16 +15,25 @@ instead of aliasing into flicker as the camera moves. A tile of
 surface (8 mm texels on walls and ground, 2-4 mm on small objects); each object gets its own random
 texture offset, so neighbours sharing a texture differ.
 
-Textures are deterministic in ``(name, seed, size)`` and cached per process;
-the arrays returned are read-only.
+Textures are deterministic in ``(name, seed, size)`` and cached per process and
+on disk (``$GEOEXPLORE_CACHE_DIR``, default ``~/.cache/geoexplore/textures``;
+set it to ``off`` to disable); the arrays returned are read-only.
 """
 
-from dataclasses import dataclass
+import hashlib
+import io
+import logging
+import os
+from dataclasses import astuple, dataclass
 from functools import lru_cache
+from pathlib import Path
 
 import numpy as np
 
 from geoexplore.errors import SimError
+
+log = logging.getLogger(__name__)
+_GENERATOR_VERSION = 1  # bump when the painting changes, so disk caches refill
 
 #: Texture edge length in texels (a power of two, so mip levels halve exactly).
 TEXTURE_SIZE = 2048
@@ -135,9 +144,18 @@ def _painter():
     return paint
 
 
+def _cache_path(name: str, seed: int, size: int) -> Path | None:
+    where = os.environ.get("GEOEXPLORE_CACHE_DIR", "")
+    if where.lower() in ("off", "0", "none"):
+        return None
+    base = Path(where) if where else Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "geoexplore"
+    key = hashlib.sha1(repr((_GENERATOR_VERSION, astuple(STYLES[name]), seed, size)).encode()).hexdigest()[:16]
+    return base / "textures" / f"{name}-{seed}-{size}-{key}.npy"
+
+
 @lru_cache(maxsize=64)
 def make_texture(name: str, seed: int = 0, size: int = TEXTURE_SIZE) -> np.ndarray:
-    """Render the named dead-leaves texture.
+    """The named dead-leaves texture (cached in memory and on disk).
 
     Parameters
     ----------
@@ -153,10 +171,35 @@ def make_texture(name: str, seed: int = 0, size: int = TEXTURE_SIZE) -> np.ndarr
     (size, size) uint8, read-only
         Tileable grey texture.
     """
-    style = STYLES[check_texture_name(name)]
+    check_texture_name(name)
     if isinstance(size, bool) or int(size) != size or size < 8 or int(size) & (int(size) - 1):
         raise SimError(f"texture size must be a power of two >= 8, got {size}")
-    size = int(size)
+    size, seed = int(size), int(seed)
+    path = _cache_path(name, seed, size)
+    if path is not None and path.is_file():
+        try:
+            out = np.load(path, allow_pickle=False)
+            if out.shape == (size, size) and out.dtype == np.uint8:
+                out.flags.writeable = False
+                return out
+        except (OSError, ValueError) as exc:
+            log.debug("texture cache %s unreadable (%s); regenerating", path, exc)
+    out = paint_texture(name, seed, size)
+    if path is not None:
+        try:
+            from geoexplore.io.atomic import atomic_write_bytes
+
+            buf = io.BytesIO()
+            np.save(buf, out, allow_pickle=False)
+            atomic_write_bytes(path, buf.getvalue())
+        except OSError as exc:  # a read-only home is fine: the texture is just painted again next time
+            log.debug("cannot write texture cache %s (%s)", path, exc)
+    return out
+
+
+def paint_texture(name: str, seed: int, size: int) -> np.ndarray:
+    """Paint the named dead-leaves texture (uncached; see :func:`make_texture`)."""
+    style = STYLES[check_texture_name(name)]
     # the name enters the seed, so two materials with seed 0 still differ
     name_key = int.from_bytes(name.encode()[:8].ljust(8, b"\0"), "little")
     rng = np.random.default_rng([int(seed) & 0xFFFFFFFF, name_key])

@@ -7,6 +7,7 @@ texture coordinates in metres, so both renderers texture the same surface
 point identically (GL per vertex, the ray caster per hit point).
 """
 
+import dataclasses
 import logging
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -16,6 +17,7 @@ import numpy as np
 
 from geoexplore.errors import SimError
 from geoexplore.geometry import Cuboid, make_T
+from geoexplore.geometry.checks import as_points
 from geoexplore.geometry.transforms import yaw_matrix
 from geoexplore.sim import ground_truth as gt
 from geoexplore.sim.spec import Box, Cylinder, MeshObject, Plane, Roof, Sky, WorldSpec, load_spec_file, parse_spec
@@ -91,8 +93,9 @@ class World:
         The solid primitives (:class:`Box`, :class:`Roof`, :class:`Cylinder`, or watertight trimesh meshes):
         occupied inside, used by :meth:`inside_solid` and the occupancy grid.
     air : Cuboid
-        Where a camera can be: the sky box, or Ω for a closed world. Faces that face
-        out of it are never seen and are left out of the ground-truth cloud.
+        Where a camera can be: the sky box, or for a closed world (no sky) the bounding box
+        of its objects. Surfaces facing out of it are never seen and are left out of the
+        ground-truth cloud.
     """
 
     name: str
@@ -120,20 +123,8 @@ class World:
         m.remove_unreferenced_vertices()
         return m
 
-    @cached_property
-    def _visible_faces(self) -> np.ndarray:
-        """(F,) bool: non-sky faces whose outer side is free air (not buried in another solid)."""
-        m = self.mesh
-        tri = np.asarray(m.vertices)[np.asarray(m.faces)]
-        cen = tri.mean(axis=1)
-        probe = cen + 1e-3 * np.asarray(m.face_normals)
-        vis = ~self.surfaces.face_is_sky & self.air.contains(probe) & ~self.inside_solid(probe)
-        return vis
-
     def inside_solid(self, points, margin: float = 0.0) -> np.ndarray:
         """(n,) bool: points inside any solid, deeper than ``margin`` metres (negative grows the solids)."""
-        from geoexplore.geometry.checks import as_points
-
         P = as_points(points, "points", allow_empty=True)
         out = np.zeros(len(P), bool)
         for s in self.solids:
@@ -144,9 +135,11 @@ class World:
     def ground_truth_cloud(self, n: int, seed=0) -> np.ndarray:
         """Sample ``n`` points uniformly by area on the visible world surface (no sky).
 
-        Faces buried in other solids (a floor under a wall) or facing out of
-        :attr:`air` are left out, and samples lying inside another solid are
-        redrawn, so every point is on a surface a camera can see.
+        A sample is kept only when the point 1 mm outside it along its face
+        normal is free air: inside :attr:`air` and in no solid. That drops the
+        parts of faces buried in other solids (a floor under a wall) and faces
+        looking out of the world (the outside of the room's walls), so every
+        point is on a surface a camera can see.
 
         Parameters
         ----------
@@ -163,13 +156,18 @@ class World:
         n = int(n)
         rng = np.random.default_rng(seed)
         V, F = np.asarray(self.mesh.vertices), np.asarray(self.mesh.faces)
-        mask = self._visible_faces
+        mask = ~self.surfaces.face_is_sky
         normals = np.asarray(self.mesh.face_normals)
-        out, have = [], 0
-        for _ in range(20):
-            pts, fi = gt.sample_faces(V, F, mask, max(2 * (n - have), 1024), rng, return_faces=True)
-            # the probe just outside the surface must be free: drops the parts of a face another solid covers
-            ok = ~self.inside_solid(pts + 1e-3 * normals[fi])
+        out, have, drawn, kept = [], 0, 0, 0
+        for _ in range(30):
+            # draw enough for the rest at the acceptance rate seen so far
+            rate = max(kept / drawn, 0.05) if drawn else 0.5
+            m = int(min(max(1.2 * (n - have) / rate, 1024), 20_000_000))
+            pts, fi = gt.sample_faces(V, F, mask, m, rng, return_faces=True)
+            probe = pts + 1e-3 * normals[fi]
+            ok = self.air.contains(probe) & ~self.inside_solid(probe)
+            drawn += m
+            kept += int(ok.sum())
             pts = pts[ok][: n - have]
             out.append(pts)
             have += len(pts)
@@ -439,6 +437,10 @@ def build_world(spec: WorldSpec, omega: Cuboid | None = None, start_pose=None) -
             omega = Cuboid(*omega)
         except Exception as exc:
             raise SimError(f"omega: expected a Cuboid or (lo, hi), got {omega!r}") from exc
+    allV = np.concatenate(mb.V)
+    # a closed world's camera space: the objects' exact bounding box (the outer side of the room's
+    # walls faces out of it); an open world's is its sky box
+    air = Cuboid(allV.min(axis=0), allV.max(axis=0)) if np.all(np.ptp(allV, axis=0) > 0) else omega
     if spec.sky is not None:
         sky: Sky = spec.sky
         ext = np.maximum(np.abs(bounds).max(axis=0), np.abs(np.stack([omega.lo_array, omega.hi_array])).max(axis=0))
@@ -450,12 +452,12 @@ def build_world(spec: WorldSpec, omega: Cuboid | None = None, start_pose=None) -
         mb.add(V, F, UV, mb.material(sky.texture, spec.seed), sky=True)
         c, h = np.asarray(box.center), np.asarray(box.size) / 2
         air = Cuboid(c - h, c + h)
-    else:
-        air = omega
     V = np.concatenate(mb.V)
     F = np.concatenate(mb.F)
     mesh = trimesh.Trimesh(V, F, process=False)
     normals = np.asarray(mesh.face_normals)
+    for arr in (mesh.vertices, mesh.faces):  # the world is immutable: a write raises instead of desyncing
+        arr.flags.writeable = False
     face_sky = np.concatenate(mb.sky)
     shade = (0.62 + 0.38 * np.clip(normals @ LIGHT_DIR, 0.0, 1.0)).astype(np.float32)
     shade[face_sky] = 1.0
@@ -569,7 +571,7 @@ def load_world(name_or_path, omega=None, start_pose=None) -> World:
             raise SimError(f"{path}: mesh file not found")
         spec = parse_spec({"name": path.stem, "objects": [{"type": "mesh", "file": str(path.resolve())}]},
                           source=str(path))
-        spec = spec.__class__(**{**spec.__dict__, "source": str(path)})
+        spec = dataclasses.replace(spec, source=str(path))
         return build_world(spec, omega, start_pose)
     valid = ", ".join(sorted(BUILTIN))
     raise SimError(f"unknown world {key!r} (valid: {valid}, or a {'/'.join(SPEC_SUFFIXES)} spec "

@@ -49,7 +49,9 @@ class InitConfig:
     rh_threshold : float
         Homography chosen when ``RH = SH / (SH + SF) > rh_threshold`` (0.40).
     min_parallax_deg : float
-        Median-ish parallax of triangulated points must exceed this (1 degree).
+        The 50th-largest parallax of the triangulated points must exceed this. ORB-SLAM uses 1 degree;
+        2 is the default here: on the room orbit at half resolution a 1.1-degree start gave 29 cm ATE
+        over 120 frames, a 2.8-degree start 2.2 cm (docs/slam.md).
     min_triangulated : int
         At least this many good points (50).
     min_matches : int
@@ -64,7 +66,7 @@ class InitConfig:
     ransac_iterations: int = 200
     sigma: float = 1.0
     rh_threshold: float = 0.40
-    min_parallax_deg: float = 1.0
+    min_parallax_deg: float = 2.0
     min_triangulated: int = 50
     min_matches: int = 100
     min_median_flow_px: float = 2.0

@@ -280,10 +280,26 @@ def reconstruct_two_view(uv1, uv2, K, config: InitConfig | None = None, seed: in
     if SH + SF <= 0:
         return TwoViewResult(False, "neither a homography nor a fundamental matrix fits")
     rh = SH / (SH + SF)
+    h_cands = []
+
     def from_h():
         _, Rs, ts, _ = cv2.decomposeHomographyMat(H, K)
         cands = [check_rt(R, t.reshape(3), uv1, uv2, inl_h, K, sigma) + (R, t.reshape(3)) for R, t in zip(Rs, ts)]
+        h_cands.extend(cands)
         return _decide(cands, int(inl_h.sum()), config, similar_frac=0.75)
+
+    def agrees_with_h(best_e) -> bool:
+        """The E solution must be one of the homography's strong hypotheses (same R within 1 deg, same t
+        direction): a far, near-planar scene also lets E's depth-reversed twin pass the cheirality test."""
+        top = max(c[0] for c in h_cands) if h_cands else 0
+        for c in h_cands:
+            if c[0] < 0.75 * top:
+                continue
+            dR = np.degrees(np.arccos(np.clip((np.trace(c[4].T @ best_e[4]) - 1) / 2, -1, 1)))
+            th, te = c[5] / max(np.linalg.norm(c[5]), 1e-12), best_e[5] / max(np.linalg.norm(best_e[5]), 1e-12)
+            if dR < 1.0 and th @ te > 0.99:
+                return True
+        return False
 
     def from_e():
         R1, R2, t = cv2.decomposeEssentialMat(E)
@@ -298,7 +314,7 @@ def reconstruct_two_view(uv1, uv2, K, config: InitConfig | None = None, seed: in
             # a homography of a dominant plane has two valid decompositions; the 5-point essential
             # matrix is not degenerate for planes, so let it decide (ORB-SLAM waits for more parallax)
             best_e, reason_e = from_e()
-            if best_e is not None:
+            if best_e is not None and agrees_with_h(best_e):
                 model, inl, best, reason = "F", inl_f, best_e, reason_e
     else:
         model, inl = "F", inl_f
@@ -310,7 +326,7 @@ def reconstruct_two_view(uv1, uv2, K, config: InitConfig | None = None, seed: in
         Rr, tr = refine_motion(R, t, uv1[inl & good], uv2[inl & good], K) if int((inl & good).sum()) >= 8 \
             else (R, t)
         n2, X2, good2, par2 = check_rt(Rr, tr, uv1, uv2, inl, K, sigma)
-        if n2 >= 0.95 * best[0] and good2.sum() >= config.min_triangulated:
+        if n2 >= 0.95 * best[0] and good2.sum() >= config.min_triangulated and par2 >= config.min_parallax_deg:
             X, good, parallax, R, t = X2, good2, par2, Rr, tr
     depth = np.median(X[good, 2])
     if not depth > 0:

@@ -292,7 +292,7 @@ class Map:
 
         The distinctive descriptor is the observation with the least median Hamming
         distance to the point's other observations (ORB-SLAM ``ComputeDistinctiveDescriptors``);
-        the distances of all points are computed in one padded (n, k, k) array.
+        the distances are computed per observation count k, one (n_k, k, k) array each.
         """
         pts = [self.points[i] for i in ids if i in self.points]
         if not pts:
@@ -302,31 +302,21 @@ class Map:
         obs_desc = []
         for mp in pts:
             obs_desc.append([kfs[k].features.descriptors[i] for k, i in mp.observations.items() if k in kfs])
-        kmax = max(len(d) for d in obs_desc)
-        if kmax == 0:
-            return
-        n = len(pts)
-        D = np.zeros((n, kmax, 32), np.uint8)
-        valid = np.zeros((n, kmax), bool)
-        for j, d in enumerate(obs_desc):
-            if d:
-                D[j, : len(d)] = d
-                valid[j, : len(d)] = True
-        words = D.view(np.uint64)  # (n, kmax, 4)
-        H = np.bitwise_count(words[:, :, None, :] ^ words[:, None, :, :]).sum(-1).astype(np.float64)
-        pair_ok = valid[:, :, None] & valid[:, None, :]
-        H[~pair_ok] = np.nan
-        with np.errstate(all="ignore"):
-            import warnings
-
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore", RuntimeWarning)
-                med = np.nanmedian(H, axis=2)
-        med[~valid] = np.inf
-        best = np.argmin(med, axis=1)
-        for j, mp in enumerate(pts):
-            if valid[j].any():
-                mp.descriptor = D[j, best[j]].copy()
+        counts = np.array([len(d) for d in obs_desc])
+        # one exact (n_k, k, k) Hamming block per observation count k: no padding, no NaN medians
+        for k in np.unique(counts).tolist():
+            if k == 0:
+                continue
+            sel = np.flatnonzero(counts == k)
+            D = np.array([obs_desc[j] for j in sel.tolist()], np.uint8).reshape(len(sel), k, 32)
+            if k <= 2:
+                best = np.zeros(len(sel), np.intp)  # ORB-SLAM keeps the first with fewer than 3 observations
+            else:
+                words = D.view(np.uint64)  # (n_k, k, 4)
+                H = np.bitwise_count(words[:, :, None, :] ^ words[:, None, :, :]).sum(-1)
+                best = np.argmin(np.median(H, axis=2), axis=1)
+            for j, bj in zip(sel.tolist(), best.tolist()):
+                pts[j].descriptor = obs_desc[j][bj].copy()
 
     def predict_levels(self, dist: np.ndarray, max_distance: np.ndarray) -> np.ndarray:
         """Pyramid level a point at ``dist`` should be seen at (ORB-SLAM ``PredictScale``)."""

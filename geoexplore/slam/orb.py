@@ -18,6 +18,7 @@ even spread without its recursion. Orientation is the intensity centroid
 Gaussian-blurred level image by ``cv2.ORB.compute`` with the orientations given.
 """
 
+import functools
 import logging
 from dataclasses import dataclass
 
@@ -92,14 +93,12 @@ def level_budgets(n_features: int, scale_factor: float, n_levels: int) -> np.nda
     return out
 
 
+@functools.lru_cache(maxsize=4)
 def _disc_offsets(radius: int) -> tuple[np.ndarray, np.ndarray]:
     """Integer (dx, dy) offsets of the disc used by the intensity centroid."""
     ys, xs = np.mgrid[-radius : radius + 1, -radius : radius + 1]
     inside = xs**2 + ys**2 <= radius * radius + radius  # ORB-SLAM's umax disc, rounded out
     return xs[inside].astype(np.intp), ys[inside].astype(np.intp)
-
-
-_DISC: dict = {}
 
 
 def intensity_centroid_angles(image: np.ndarray, xy: np.ndarray, radius: int = HALF_PATCH) -> np.ndarray:
@@ -114,7 +113,7 @@ def intensity_centroid_angles(image: np.ndarray, xy: np.ndarray, radius: int = H
     """
     if len(xy) == 0:
         return np.zeros(0)
-    dx, dy = _DISC.get(radius) or _DISC.setdefault(radius, _disc_offsets(radius))
+    dx, dy = _disc_offsets(int(radius))
     w = image.shape[1]
     # One flat gather is much faster than 2-D fancy indexing; the moments are then two mat-vecs.
     flat = (xy[:, 1].astype(np.intp) * w + xy[:, 0].astype(np.intp))[:, None] + (dy * w + dx)[None]

@@ -52,7 +52,7 @@ def test_existing_out_dir_is_refused(capsys, tmp_path):
 
 def test_short_oracle_run(capsys, tmp_path):
     out = tmp_path / "run"
-    assert main(["explore", "--mode", "oracle", "--max-time", "1.5", "--out", str(out), "--no-progress"]) == 0
+    assert main(["explore", "--mode", "oracle", "--max-time", "1", "--out", str(out), "--no-progress"]) == 0
     text = capsys.readouterr().out
     assert f"report: {out / 'report.json'}" in text and "coverage" in text
     d = json.loads((out / "report.json").read_text())

@@ -52,7 +52,7 @@ def _render_orbit(n_frames):
 
 @pytest.fixture(scope="module")
 def room_seq(tmp_path_factory):
-    stamps, imgs, poses = _render_orbit(40)
+    stamps, imgs, poses = _render_orbit(50)
     return _write_sequence(tmp_path_factory.mktemp("room") / "seq", imgs, stamps, poses)
 
 
@@ -80,7 +80,7 @@ def test_outputs_and_evaluate(room_seq, tmp_path, capsys):
     for key in ("frames", "tracked", "lost", "keyframes", "map_points", "loops", "maps", "init_time_s",
                 "fps_excl_init"):
         assert key in stats
-    assert stats["frames"] == 40 and stats["tracked"] >= 30
+    assert stats["frames"] == 50 and stats["tracked"] >= 30
     from geoexplore.io.ply import read_ply
     from geoexplore.io.trajectory_files import read_tum
 
@@ -89,7 +89,7 @@ def test_outputs_and_evaluate(room_seq, tmp_path, capsys):
     assert len(read_ply(out / "map.ply")) == stats["map_points"]
     lines = (out / "timing.csv").read_text().splitlines()
     assert lines[0].startswith("frame,timestamp,ms,state,keyframe")
-    assert len(lines) == 41
+    assert len(lines) == 51
     ev = json.loads((out / "evaluation.json").read_text())
     assert ev["ate"]["ape"]["rmse"] < 0.05
     assert "ATE (Sim3) RMSE" in capsys.readouterr().out

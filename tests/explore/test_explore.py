@@ -13,7 +13,7 @@ from geoexplore.messages import VelocityCommand
 from geoexplore.planning.policies import make_planner, register_planner
 from geoexplore.planning.snapshot import PlanFailure
 
-SHORT = ExploreConfig(world="room", mode="oracle", max_time_s=4.0, seed=3)
+SHORT = ExploreConfig(world="room", mode="oracle", max_time_s=3.0, seed=3)
 
 
 @pytest.fixture(scope="module")
@@ -34,23 +34,23 @@ def test_short_oracle_run_writes_every_file_and_field(short_run):
     for k in REQUIRED_FIELDS:
         assert k in d, k
     assert d["terminated"] == "timeout" and not d["interrupted"]
-    assert d["sim_time_s"] == pytest.approx(4.0)
+    assert d["sim_time_s"] == pytest.approx(3.0)
     assert d["collisions"] == 0
     assert 0.02 < d["coverage"] < 1.0
     assert 0.0 < d["surface_coverage"] <= 1.0
     assert d["ate_rmse_m"] == 0.0  # oracle mode flies by the true pose
-    assert d["path_length_m"] > 0.5  # it flew somewhere in 4 s
+    assert d["path_length_m"] > 0.3  # it flew somewhere in 3 s
     assert d["reward"] > 0
     for f in FILES:
         assert (short_run.out_dir / f).stat().st_size > 0, f
     on_disk = json.loads((short_run.out_dir / "report.json").read_text())
     assert on_disk["coverage"] == d["coverage"]
     rows = (short_run.out_dir / "coverage.csv").read_text().splitlines()
-    assert rows[0].startswith("t_s,coverage") and len(rows) >= 5
+    assert rows[0].startswith("t_s,coverage") and len(rows) >= 4
     cov = [float(r.split(",")[1]) for r in rows[1:]]
     assert cov[-1] >= cov[0]  # (a free voxel may later turn occupied, so not strictly monotone)
     gt = np.loadtxt(short_run.out_dir / "trajectory_gt.txt")
-    assert gt.shape[1] == 8 and len(gt) == 80  # 4 s at 20 Hz, TUM rows
+    assert gt.shape[1] == 8 and len(gt) == 60  # 3 s at 20 Hz, TUM rows
 
 
 def test_map_files_read_back(short_run):
@@ -115,9 +115,9 @@ class Spinner:
 def test_custom_planner_plugged_in_by_registry(room):
     register_planner("spinner-test", lambda config: Spinner(), overwrite=True)
     planner = make_planner("spinner-test")
-    rep = run_exploration(ExploreConfig(world="room", mode="oracle", max_time_s=2.0), planner=planner, world=room)
+    rep = run_exploration(ExploreConfig(world="room", mode="oracle", max_time_s=1.5), planner=planner, world=room)
     assert rep.data["policy"] == "spinner"
-    assert planner.calls >= 39  # a reactive (command) planner is asked every step
+    assert planner.calls >= 29  # a reactive (command) planner is asked every step
     assert rep.data["path_length_m"] < 0.05  # it only turned
     assert rep.data["coverage"] > 0.02
 
@@ -130,24 +130,24 @@ class Hopeless:
 
 
 def test_no_reachable_frontier_ends_stuck_with_a_report(tmp_path, room):
-    cfg = ExploreConfig(world="room", mode="oracle", max_time_s=30.0, stuck_after_s=1.5)
+    cfg = ExploreConfig(world="room", mode="oracle", max_time_s=30.0, stuck_after_s=1.0)
     rep = run_exploration(cfg, planner=Hopeless(), out_dir=tmp_path / "stuck", world=room)
     assert rep.data["terminated"] == "stuck"
     assert "never finds a path" in rep.data["reason"]
-    assert rep.data["sim_time_s"] < 3.0
+    assert rep.data["sim_time_s"] < 2.5
     assert (tmp_path / "stuck" / "report.json").exists()
 
 
 def test_ctrl_c_writes_the_report_so_far(tmp_path, room):
     def interrupt(info):
-        if info.stamp >= 1.0:
+        if info.stamp >= 0.5:
             raise KeyboardInterrupt
 
     rep = run_exploration(ExploreConfig(world="room", mode="oracle", max_time_s=30.0), out_dir=tmp_path / "int",
                           on_step=interrupt, world=room)
     assert rep.data["interrupted"] and rep.data["terminated"] == "timeout"
     assert "interrupted" in rep.data["reason"]
-    assert rep.data["sim_time_s"] == pytest.approx(1.0)
+    assert rep.data["sim_time_s"] == pytest.approx(0.5)
     assert (tmp_path / "int" / "report.json").exists()
 
 
@@ -182,3 +182,24 @@ def test_oracle_testworld_target(tmp_path):
     rep = run_exploration(ExploreConfig(world="testworld", mode="oracle", max_time_s=900.0, seed=11))
     assert rep.data["coverage"] >= 0.90
     assert rep.data["collisions"] == 0
+
+
+@pytest.mark.slow
+def test_slam_room_short_run_is_aligned_and_safe():
+    rep = run_exploration(ExploreConfig(world="room", mode="slam", max_time_s=20.0, seed=0))
+    d = rep.data
+    assert d["terminated"] == "timeout"
+    assert d["slam"]["alignment_scale"] is not None
+    assert d["ate_rmse_m"] is not None and d["ate_rmse_m"] <= 0.10
+    assert d["collisions"] == 0
+    assert d["all_losses_recovered"]
+    assert d["coverage"] > 0.2
+
+
+@pytest.mark.slow
+def test_real_life_mode_uses_no_ground_truth_and_still_aligns():
+    rep = run_exploration(ExploreConfig(world="room", mode="slam", real_life=True, max_time_s=20.0, seed=0))
+    d = rep.data
+    assert d["slam"]["alignment_scale"] is not None
+    assert d["ate_rmse_m"] is not None and d["ate_rmse_m"] <= 0.30
+    assert d["collisions"] == 0

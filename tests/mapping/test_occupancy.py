@@ -283,3 +283,37 @@ def test_agrees_with_octomap_on_benchmark_scans():
     assert abs(m.count_occupied() - occ) <= 0.005 * occ
     assert abs(m.count_free() - free) <= 0.005 * free
     assert m.nbytes <= 3 * t.memoryUsage()
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_agrees_exactly_with_octomap_on_voxel_boundaries(seed):
+    # points and origins on voxel borders, every resolution, with and without max_range: the
+    # float32 ray set-up mirrors OctoMap's, so ties break alike and the counts are identical
+    octomap = pytest.importorskip("octomap")
+    rng = np.random.default_rng(seed)
+    for res in (0.1, 0.25):
+        m = OccupancyMap(res, ((-30, -30, -30), (30, 30, 30)))
+        t = octomap.OcTree(res)
+        for max_range in (-1.0, 3.0):
+            o = np.round(rng.uniform(-2, 2, 3) / res) * res
+            pts = np.round(rng.uniform(-5, 5, (400, 3)) / res) * res
+            m.insert_scan(pts, o, max_range=max_range)
+            t.insertPointCloud(pts, o.copy(), maxrange=max_range)
+        assert (m.count_occupied(), m.count_free()) == octomap_counts(t, res)
+
+
+def test_dense_window_and_distance_grid():
+    poses, scans = _scene(8, n_poses=1, n_points=1500)
+    m = OccupancyMap(RES, ((-1, -1, -1), (7, 6, 4)))
+    m.insert_scan(scans[0], poses[0][:3, 3])
+    klo, st = m.dense_window((0, 0, 0), (6, 5, 3))
+    K = np.stack(np.meshgrid(*[np.arange(klo[a], klo[a] + st.shape[a]) for a in range(3)], indexing="ij"), -1)
+    assert np.array_equal(st.ravel(), m.state_at_keys(K.reshape(-1, 3)))
+    klo, dist = m.distance_grid((0, 0, 0), (6, 5, 3))
+    occ = st == 1
+    assert occ.any()
+    c = np.argwhere(occ)
+    q = np.argwhere(~occ)[:50]
+    ref = np.linalg.norm(q[:, None, :] - c[None], axis=2).min(axis=1) * RES
+    assert np.allclose(dist[tuple(q.T)], ref)
+    assert np.all(dist[occ] == 0)

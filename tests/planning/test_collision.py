@@ -2,7 +2,6 @@
 
 import numpy as np
 import pytest
-from conftest import ROOM, fibonacci_dirs, room_boxes, scanned_map
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -10,6 +9,7 @@ from geoexplore.errors import PlanningError
 from geoexplore.geometry.cuboid import Cuboid
 from geoexplore.mapping.occupancy import OccupancyMap
 from geoexplore.planning.collision import CollisionChecker, CollisionConfig
+from geoexplore.planning.scenes import ROOM, cast, fibonacci_dirs, room_boxes, scanned_map
 
 R = 0.25
 
@@ -141,8 +141,6 @@ def test_incremental_update_equals_a_fresh_checker():
     rng = np.random.default_rng(0)
     inc = CollisionChecker(ROOM, CollisionConfig(unknown_is_obstacle=False)).update(m.snapshot(), (2, 2, 1.5))
     # a box appears in the room (new occupied voxels), then a second scan frees some voxels
-    from conftest import cast
-
     boxes2 = boxes + [((3.0, 3.0, 0.0), (3.6, 3.6, 1.2))]
     m.insert_scan(cast((5.0, 5.0, 1.0), fibonacci_dirs(4000), boxes2), np.array([5.0, 5.0, 1.0]))
     for _ in range(3):  # repeated misses clear occupied voxels on the rays (log-odds)
@@ -166,8 +164,6 @@ def test_nearest_valid_steps_out_of_an_inflated_voxel():
 
 def test_delta_updates_from_last_scan_match_a_full_read():
     """With the live map and consecutive versions, only each scan's changed voxels are applied."""
-    from conftest import cast
-
     boxes = room_boxes()
     m = OccupancyMap(0.1, ROOM)
     cfg = CollisionConfig(unknown_is_obstacle=False)
@@ -180,3 +176,19 @@ def test_delta_updates_from_last_scan_match_a_full_read():
     np.testing.assert_array_equal(inc._keys, fresh._keys)
     P = np.random.default_rng(1).uniform((0.3, 0.3, 0.3), (7.7, 7.7, 3.7), (300, 3))
     np.testing.assert_array_equal(inc.are_states_valid(P), fresh.are_states_valid(P))
+
+
+def test_a_drone_can_leave_a_fresh_start_seen_by_one_forward_camera_scan():
+    """The surface probes beside and above the drone are never visible to its forward camera."""
+    from geoexplore.geometry.transforms import T_BODY_CAM
+    from geoexplore.mapping.synthetic import BoxRoom, depth_scan
+
+    room = BoxRoom(np.zeros(3), np.array([8.0, 8.0, 4.0]), np.zeros((0, 2, 3)))
+    T_wb = np.eye(4)
+    T_wb[:3, 3] = (1.0, 4.0, 1.5)  # facing +x
+    T_wc = T_wb @ T_BODY_CAM
+    m = OccupancyMap(0.1, ROOM)
+    m.insert_scan(depth_scan(room, T_wc, 20000, np.random.default_rng(0)), T_wc[:3, 3], max_range=10.0)
+    c = CollisionChecker(ROOM).update(m, T_wb[:3, 3])
+    assert c.is_motion_valid(T_wb[:3, 3], (2.5, 4.0, 1.5))  # straight ahead, in view
+    assert not c.is_motion_valid(T_wb[:3, 3], (1.0, 2.5, 1.5))  # sideways: never observed

@@ -4,7 +4,6 @@ import dataclasses
 
 import numpy as np
 import pytest
-from conftest import ROOM, room_boxes, scanned_map
 
 from geoexplore.errors import PlanningError
 from geoexplore.mapping.frontiers import Frontier, FrontierTracker
@@ -19,6 +18,7 @@ from geoexplore.planning.policies import (
     register_planner,
 )
 from geoexplore.planning.rrt_star import RRTStarConfig
+from geoexplore.planning.scenes import ROOM, room_boxes, scanned_map
 from geoexplore.planning.snapshot import Path, PlanFailure, PlannerSnapshot
 
 CFG = PolicyConfig(rrt=RRTStarConfig(time_budget_s=None))
@@ -204,3 +204,50 @@ def test_the_documented_custom_planner_works(room_map):
     assert planner.plan(snap(room_map)) == VelocityCommand(vx=0.2, yaw_rate=0.2)
     r = planner.plan(snap(room_map, frontiers=(frontier(4, [(6.5, 1.5, 1.0)]),)))
     assert isinstance(r, Path) and r.frontier_id == 4
+
+
+def test_a_goal_reached_twice_is_not_chosen_again(open_room):
+    """A frontier that its viewpoint cannot clear must not trap the drone (invalidate after each arrival)."""
+    stubborn = frontier(1, [(2.5, 1.5, 1.0)])
+    other = frontier(2, [(5.5, 5.5, 2.0)])
+    planner = make_planner("nearest", CFG)
+    at = np.array([2.5, 1.5, 1.0])
+    assert planner.plan(snap(open_room, frontiers=(stubborn, other))).frontier_id == 1
+    for _ in range(2):  # arrives, the frontier is still there, the loop asks for a new goal
+        planner.invalidate()
+        r = planner.plan(snap(open_room, p=at, frontiers=(stubborn, other)))
+    assert r.frontier_id == 2
+
+
+def test_gain_options_switch_and_tour(open_room):
+    import dataclasses as dc
+
+    small = frontier(1, [(3.5, 1.5, 1.0)], gains=[5])
+    big = frontier(2, [(2.0, 4.0, 1.0)], gains=[500])
+    switching = make_planner("gain", dc.replace(CFG, switch_factor=2.0))
+    first = switching.plan(snap(open_room, frontiers=(small,)))
+    assert first.frontier_id == 1
+    assert switching.plan(snap(open_room, frontiers=(small,))) is first  # nothing better: kept
+    assert switching.plan(snap(open_room, frontiers=(small, big))).frontier_id == 2  # 100x the gain: switch
+    keeping = make_planner("gain", CFG)  # default: keep the target while it is valid and alive
+    first = keeping.plan(snap(open_room, frontiers=(small,)))
+    assert keeping.plan(snap(open_room, frontiers=(small, big))) is first
+
+    fs = (frontier(1, [(6.5, 1.5, 1.0)]), frontier(2, [(2.5, 1.5, 1.0)]), frontier(3, [(4.5, 1.5, 1.0)]))
+    touring = make_planner("gain", dc.replace(CFG, tour_frontiers=10))
+    r = touring.plan(snap(open_room, frontiers=fs))
+    assert r.frontier_id == 2 and "score" in r.info  # the tour from the drone visits x = 2.5 first
+
+
+def test_open_tour_is_a_short_permutation():
+    from geoexplore.planning.policies import open_tour
+
+    rng = np.random.default_rng(0)
+    P = rng.uniform(0, 10, (25, 3))
+    order = open_tour(np.zeros(3), P)
+    assert sorted(order.tolist()) == list(range(25))
+
+    def length(o):
+        return np.linalg.norm(np.diff(np.vstack([np.zeros(3), P[o]]), axis=0), axis=1).sum()
+
+    assert length(order) <= length(np.argsort(np.linalg.norm(P, axis=1)))

@@ -3,16 +3,17 @@
 import subprocess
 import sys
 import textwrap
+from pathlib import Path as FilePath
 
 import numpy as np
 import pytest
-from conftest import ROOM
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from geoexplore.errors import PlanningError
 from geoexplore.planning.collision import CollisionChecker, CollisionConfig
 from geoexplore.planning.rrt_star import RRTStarConfig, plan_path, travel_yaws
+from geoexplore.planning.scenes import ROOM
 from geoexplore.planning.snapshot import Path, PlanFailure
 
 EXACT = RRTStarConfig()  # no wall-clock cap (the default): bit-exact
@@ -117,12 +118,11 @@ def test_travel_yaws_follow_the_segments():
     assert travel_yaws(W, final_yaw=1.0)[-1] == 1.0
 
 
-def test_no_nanobind_leak_warnings_at_exit():
+def test_plans_in_a_fresh_interpreter_and_exits_cleanly():
+    """No nanobind leak report or crash at exit (OMPL objects never outlive plan_path)."""
     code = textwrap.dedent("""
-        import sys
-        sys.path.insert(0, "tests/planning")
         import numpy as np
-        from conftest import ROOM, room_boxes, scanned_map
+        from geoexplore.planning.scenes import ROOM, room_boxes, scanned_map
         from geoexplore.planning.collision import CollisionChecker
         from geoexplore.planning.rrt_star import plan_path, RRTStarConfig
         m = scanned_map(room_boxes(), [(1.5, 1.5, 1.0), (6.5, 1.5, 1.0), (4.0, 7.0, 1.5)], n_rays=3000)
@@ -130,7 +130,8 @@ def test_no_nanobind_leak_warnings_at_exit():
         p = plan_path(c, (1.5, 1.5, 1.0), (6.5, 1.5, 1.0), config=RRTStarConfig(time_budget_s=None), seed=1)
         print("ok", bool(p))
     """)
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    repo = FilePath(__file__).resolve().parents[2]
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=repo)
     assert out.returncode == 0, out.stderr
     assert "ok" in out.stdout
     assert "leak" not in out.stderr.lower(), out.stderr

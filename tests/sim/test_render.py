@@ -16,15 +16,28 @@ from geoexplore.sim.renderer import RenderedFrame, Renderer, camera_profile
 
 
 @pytest.fixture(scope="module")
-def room():
-    return load_world("room")
+def gl_of():
+    """``gl_of(name)``: a GL renderer of a built-in world, shared by the tests of this module."""
+    made = {}
+
+    def get(name):
+        if name not in made:
+            made[name] = make_renderer(load_world(name), ARDRONE_FRONT, backend="gl")
+        return made[name]
+
+    yield get
+    for r in made.values():
+        r.close()
 
 
 @pytest.fixture(scope="module")
-def room_gl(room):
-    r = make_renderer(room, ARDRONE_FRONT, backend="gl")
-    yield r
-    r.close()
+def room_gl(gl_of):
+    return gl_of("room")
+
+
+@pytest.fixture(scope="module")
+def room(room_gl):
+    return room_gl.world
 
 
 def cam_at(x, y, z, yaw):
@@ -42,10 +55,8 @@ def test_frame_types_and_protocol(room, room_gl):
     assert f.grey.std() > 20  # textured, not flat
 
 
-def test_sky_has_zero_depth():
-    w = load_world("testworld")
-    with make_renderer(w, backend="gl") as r:
-        f = r.render(cam_at(-22, -2, 1.0, 0.0))
+def test_sky_has_zero_depth(gl_of):
+    f = gl_of("testworld").render(cam_at(-22, -2, 1.0, 0.0))
     top = f.depth[:20]
     assert (top == 0).mean() > 0.5 and f.grey[:20].mean() > 60  # textured sky, no depth
     assert (f.depth[-20:] > 0).all()  # the ground below the horizon
@@ -125,10 +136,10 @@ def _silhouette_mask(*depths):
 
 @pytest.mark.parametrize("name, pose", [("room", (0.5, -0.5, 1.3, 0.6)), ("testworld", (-15, 2, 3.0, -0.4)),
                                         ("maze", (-6.0, -6.0, 1.2, 0.0))])
-def test_gl_and_ray_renderers_agree(name, pose):
-    w = load_world(name)
-    T = cam_at(*pose) @ make_T(yaw_matrix(0.0), [0, 0, 0])
-    with make_renderer(w, backend="gl") as g, make_renderer(w, backend="ray") as r:
+def test_gl_and_ray_renderers_agree(gl_of, name, pose):
+    g = gl_of(name)
+    T = cam_at(*pose)
+    with make_renderer(g.world, backend="ray") as r:
         assert isinstance(g, GLRenderer) and isinstance(r, RayRenderer)
         fg, fr = g.render(T), r.render(T)
     edge = _silhouette_mask(fg.depth, fr.depth)
@@ -144,12 +155,11 @@ def test_gl_and_ray_renderers_agree(name, pose):
 
 
 @pytest.mark.parametrize("name, pose", [("room", (-0.5, 0.0, 1.0, 0.4)), ("testworld", (-20, -8, 4.0, 0.5))])
-def test_ground_truth_points_land_on_the_depth_image(name, pose):
-    w = load_world(name)
-    cam = ARDRONE_FRONT
+def test_ground_truth_points_land_on_the_depth_image(gl_of, name, pose):
+    r = gl_of(name)
+    w, cam = r.world, r.camera
     T = cam_at(*pose)
-    with make_renderer(w, cam, backend="gl") as r:
-        f = r.render(T)
+    f = r.render(T)
     P = transform_points(invert(T), w.ground_truth_cloud(40000, seed=1))
     uv, front = cam.project(P)
     ok = front & (P[:, 2] > 0.1) & cam.in_image(uv, margin=1.0)
@@ -182,7 +192,7 @@ def test_renderer_lifecycle(room):
             r.render(T)
     assert all(np.array_equal(frames[0], f) for f in frames[1:])  # deterministic
     # two renderers of different worlds alive at once, used interleaved: each keeps its own context
-    maze = load_world("maze")
+    maze = load_world("maze")  # (and the module's shared renderers are alive as well)
     Tm = maze.start_pose @ T_BODY_CAM
     a, b = make_renderer(room, backend="gl"), make_renderer(maze, backend="gl")
     try:
@@ -238,9 +248,10 @@ def test_auto_falls_back_to_ray_caster_with_a_warning(room, monkeypatch, caplog)
         make_renderer(room, backend="gl")
 
 
-def test_texture_filtering_is_stable_under_subpixel_motion():
+def test_texture_filtering_is_stable_under_subpixel_motion(gl_of):
     """Mipmapped textures barely change when the camera moves a tenth of a pixel; point sampling flickers."""
-    w = load_world("testworld")
+    trilinear = gl_of("testworld")
+    w = trilinear.world
     c, s = np.cos(0.35), np.sin(0.35)
     # looking 20 degrees down over the ground from 6 m: 15-30 m away, textures minified 10-20x
     T0 = cam_at(-25.0, 0.0, 6.0, 0.0) @ make_T(np.array([[1, 0, 0], [0, c, -s], [0, s, c]]), [0, 0, 0])
@@ -250,7 +261,7 @@ def test_texture_filtering_is_stable_under_subpixel_motion():
         a, b = r.render(T0).grey.astype(int), r.render(T1).grey.astype(int)
         return np.abs(a - b).mean()
 
-    with make_renderer(w, backend="gl") as trilinear, make_renderer(w, backend="gl", texture_filter="nearest") as pt:
+    with make_renderer(w, backend="gl", texture_filter="nearest") as pt:
         filtered, point_sampled = change(trilinear), change(pt)
     assert filtered < 0.5
     assert point_sampled > 3 * filtered

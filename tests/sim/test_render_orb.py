@@ -107,3 +107,30 @@ def test_relative_rotation_from_essential_matrix_matches_ground_truth(world_and_
             errors.append(math.degrees(rotation_angle(R_est @ T_c2_c1[:3, :3].T)))
     assert max(errors) < 2.0, errors
     assert np.median(errors) < 0.5, errors
+
+
+def test_every_texture_is_corner_rich_from_half_a_metre_to_fifteen(tmp_path):
+    """One 60 x 60 m wall per texture: ORB finds >= 300 keypoints frontally and at 60 degrees, 0.5-15 m away."""
+    import json
+
+    from geoexplore.sim.textures import texture_names
+
+    names = [n for n in texture_names() if n != "sky"]
+    spec = {"name": "walls", "sky": None, "start": {"position": [-10, 0, 0]},
+            "omega": {"lo": [-40, -30, -30], "hi": [0, 100 * len(names) + 30, 30]},
+            "objects": [{"type": "box", "center": [1, 100 * i, 0], "size": [2, 60, 60], "texture": n}
+                        for i, n in enumerate(names)]}
+    p = tmp_path / "walls.json"
+    p.write_text(json.dumps(spec))
+    w = load_world(p)
+    orb = cv2.ORB_create(1000)
+    low = {}
+    with make_renderer(w, backend="gl") as r:
+        for i, n in enumerate(names):
+            for dist in (0.5, 2.0, 15.0):
+                for deg in (0.0, 60.0):
+                    T = make_T(yaw_matrix(math.radians(deg)), [-dist, 100 * i, 0.0]) @ T_BODY_CAM
+                    k = len(orb.detect(r.render(T).grey, None))
+                    if k < 300:
+                        low[(n, dist, deg)] = k
+    assert not low, low

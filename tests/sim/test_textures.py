@@ -5,12 +5,12 @@ import numpy as np
 import pytest
 
 from geoexplore.errors import SimError
-from geoexplore.sim.textures import STYLES, make_texture, mip_pyramid, texture_names, tile_metres
+from geoexplore.sim.textures import STYLES, make_texture, mip_pyramid, paint_texture, texture_names, tile_metres
 
 
 def test_deterministic_and_seeded():
     a = make_texture("brick", 3, 256)
-    b = make_texture.__wrapped__("brick", 3, 256)  # regenerated, bypassing the cache
+    b = paint_texture("brick", 3, 256)  # painted again, bypassing the caches
     assert np.array_equal(a, b)
     assert not np.array_equal(a, make_texture("brick", 4, 256))
     assert not np.array_equal(make_texture("grass", 3, 256), make_texture("gravel", 3, 256))
@@ -61,3 +61,16 @@ def test_bad_names_and_sizes():
         make_texture("grass", 0, 100)
     assert tile_metres("sky") > tile_metres("grass") > 0
     assert set(texture_names()) == set(STYLES)
+
+
+def test_disk_cache_round_trip(tmp_path, monkeypatch):
+    monkeypatch.setenv("GEOEXPLORE_CACHE_DIR", str(tmp_path))
+    a = make_texture.__wrapped__("gravel", 9, 128)  # bypass the in-memory cache: paints and stores
+    files = list((tmp_path / "textures").glob("gravel-9-128-*.npy"))
+    assert len(files) == 1
+    b = make_texture.__wrapped__("gravel", 9, 128)  # loads
+    assert np.array_equal(a, b) and not b.flags.writeable
+    files[0].write_bytes(b"garbage")  # a broken cache file is repainted, not an error
+    assert np.array_equal(make_texture.__wrapped__("gravel", 9, 128), a)
+    monkeypatch.setenv("GEOEXPLORE_CACHE_DIR", "off")
+    assert np.array_equal(make_texture.__wrapped__("gravel", 9, 128), a)

@@ -54,6 +54,8 @@ def test_world_is_immutable(world):
         world.start_pose[0, 3] = 5.0
     with pytest.raises(ValueError):
         world.surfaces.face_material[0] = 1
+    with pytest.raises(ValueError):
+        world.mesh.vertices[0, 0] = 1.0
 
 
 def test_room_ladder_has_separate_rungs():
@@ -284,3 +286,62 @@ def test_occupancy_properties(tmp_path_factory, c, s, res, yaw):
     # occupied voxels are near the box: their centre lies within the box grown by the half diagonal
     far = ~wr.inside_solid(every, margin=-res * np.sqrt(3) / 2 - 1e-9)
     assert not (occ & far).any()
+
+
+def test_gable_roof_solid(tmp_path):
+    d = _spec(objects=[{"type": "plane", "z": 0, "lo": [-5, -5], "hi": [5, 5]},
+                       {"type": "box", "center": [2, 0, 1], "size": [3, 2, 2], "yaw": 0.4},
+                       {"type": "roof", "center": [2, 0, 2], "size": [3.6, 2.6, 1.2], "yaw": 0.4}], sky=None,
+              start={"position": [-3, -3, 1]})
+    p = tmp_path / "roof.json"
+    p.write_text(json.dumps(d))
+    w = load_world(p)
+    roof_faces = w.surfaces.face_object == 2
+    roof = trimesh.Trimesh(w.mesh.vertices, w.mesh.faces[roof_faces])
+    roof.remove_unreferenced_vertices()
+    assert roof.is_watertight and roof.is_winding_consistent and roof.volume > 0  # closed, outward
+    assert np.isclose(roof.volume, 3.6 * 2.6 * 1.2 / 2)
+    P = np.random.default_rng(0).uniform(roof.bounds[0] - 0.2, roof.bounds[1] + 0.2, (5000, 3))
+    from geoexplore.sim.ground_truth import inside_primitive
+
+    assert np.array_equal(inside_primitive(w.solids[2], P), roof.contains(P))
+    g = w.ground_truth_occupancy(0.1)
+    centres = g.centers(np.ones(g.shape, bool))
+    assert g.occupied_at(centres[w.inside_solid(centres)]).all()
+    assert not (g.occupied_at(centres) & ~w.inside_solid(centres, margin=-0.1 * np.sqrt(3) / 2 - 1e-9)).any()
+    # the ridge: 3.2 m high at the roof's centre line, not above
+    assert w.inside_solid(np.array([[2.0, 0.0, 3.15]]))[0] and not w.inside_solid(np.array([[2.0, 0.0, 3.25]]))[0]
+
+
+_junk = st.one_of(st.none(), st.booleans(), st.integers(-5, 5), st.floats(allow_nan=True), st.text(max_size=4),
+                  st.lists(st.floats(-3, 3), max_size=4),
+                  st.dictionaries(st.text(max_size=3), st.integers(), max_size=2))
+
+
+@settings(max_examples=60, deadline=None)
+@given(field=st.sampled_from(["center", "size", "yaw", "texture", "seed", "type", "radius", "z", "lo", "file"]),
+       value=_junk, which=st.integers(0, 2))
+def test_malformed_specs_raise_simerror_naming_the_object(field, value, which):
+    """Any junk value in any field either parses or raises one SimError line naming objects[i]."""
+    from geoexplore.sim.spec import parse_spec
+
+    d = _spec()
+    d["objects"][which][field] = value
+    try:
+        parse_spec(d, source="fuzz.yaml")
+    except SimError as exc:
+        msg = str(exc)
+        assert msg.startswith(f"fuzz.yaml: objects[{which}]") and "\n" not in msg
+
+
+@settings(max_examples=60, deadline=None)
+@given(field=st.sampled_from(["omega", "start", "sky", "seed", "name", "objects", "description", 7]), value=_junk)
+def test_malformed_top_level_raises_simerror(field, value):
+    from geoexplore.sim.spec import parse_spec
+
+    d = _spec()
+    d[field] = value
+    try:
+        parse_spec(d, source="fuzz.yaml")
+    except SimError as exc:
+        assert str(exc).startswith("fuzz.yaml: ") and "\n" not in str(exc)

@@ -141,3 +141,26 @@ def backend_T_drift(T_cw_true, k):
     from geoexplore.slam import backend
 
     return backend.T_from_sim3(backend.sim3_from_T(T_cw_true) @ drift(k).inverse())
+
+
+def test_loop_closer_indexes_keyframes_and_forgets_culled_ones():
+    from geoexplore.slam.loop_closing import LoopCloser
+    from geoexplore.slam.map import Map
+    from geoexplore.slam.orb import OrbFeatures
+
+    rng = np.random.default_rng(0)
+    m = Map()
+    closer = LoopCloser(m, np.array([[400.0, 0, 320], [0, 400.0, 180], [0, 0, 1]]))
+    kfs = []
+    for k in range(3):
+        n = 200
+        uv = rng.uniform([0, 0], [640, 360], (n, 2))
+        f = OrbFeatures(uv, uv, np.zeros(n, np.int32), np.zeros(n), np.zeros(n),
+                        rng.integers(0, 256, (n, 32), dtype=np.uint8))
+        kfs.append(m.add_keyframe(float(k), np.eye(4), f))
+        res = closer.process(kfs[-1])
+        assert not res and "too few keyframes" in res.reason
+    assert closer.database.ids() == [0, 1, 2]
+    m.erase_keyframe(kfs[1])
+    closer.process(kfs[2])  # re-processing is harmless and syncs the database with the map
+    assert closer.database.ids() == [0, 2]

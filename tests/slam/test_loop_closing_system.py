@@ -1,8 +1,5 @@
-"""End to end: the SLAM system on a rendered orbit that revisits its start, with and without loop closing.
-
-The LoopCloser is wired after local mapping here, in the test, until geoexplore.slam.system calls it itself
-(one call per new keyframe after ``LocalMapper.run``).
-"""
+"""End to end: the SLAM system on a rendered orbit that revisits its start, with and without loop closing,
+then relocalisation of rendered views in the saved and reloaded map."""
 
 import numpy as np
 import pytest
@@ -16,7 +13,6 @@ def run_orbit(with_loops: bool):
     from geoexplore.sim import load_world, make_renderer
     from geoexplore.sim.patterns import PatternConfig, pattern_trajectory
     from geoexplore.slam.config import SlamConfig
-    from geoexplore.slam.loop_closing import LoopCloser, LoopConfig
     from geoexplore.slam.system import Slam
 
     world = load_world("room")
@@ -26,29 +22,30 @@ def run_orbit(with_loops: bool):
     T_wc = traj.poses_se3[idx] @ T_BODY_CAM
     stamps = np.arange(len(idx)) / 20.0
     renderer = make_renderer(world, ARDRONE_FRONT)
-    slam = Slam(ARDRONE_FRONT, SlamConfig(seed=0))
-    wired = {"map": None}
+    slam = Slam(ARDRONE_FRONT, SlamConfig(seed=0, loop_closing=with_loops))
     closed = []
+    wrapped = {"closer": None}
 
-    def wire():
-        closer = LoopCloser(slam.map, slam.K, LoopConfig(), parent_of=lambda k: slam._kf_parent.get(k))
-        run = slam.mapper.run
+    def record_loops():
+        """Record what the system's loop closer does (a new map gets a new closer)."""
+        closer = slam.loop_closer
+        if closer is None or closer is wrapped["closer"]:
+            return
+        process = closer.process
 
-        def run_and_close(kf):
-            out = run(kf)
-            res = closer.process(kf)
+        def recording(kf):
+            res = process(kf)
             if res:
                 closed.append(res)
-            return out
+            return res
 
-        slam.mapper.run = run_and_close
-        wired["map"] = slam.map
+        closer.process = recording
+        wrapped["closer"] = closer
 
     reloc_err = []
     try:
         for t, T in zip(stamps, T_wc):
-            if with_loops and wired["map"] is not slam.map:
-                wire()
+            record_loops()
             slam.track(renderer.render(T).grey, float(t))
         tr = slam.trajectory()
         gt = {round(float(t), 4): T[:3, 3] for t, T in zip(stamps, T_wc)}
@@ -90,11 +87,11 @@ def relocalise_in_saved_map(slam, renderer, poses, S_world_slam, tmp_dir=None):
 
 def test_orbit_closes_its_loop_and_the_ate_drops():
     ate_on, closed, stats, length, reloc_err = run_orbit(True)
-    ate_off, _, _, _, _ = run_orbit(False)
+    ate_off, _, stats_off, _, _ = run_orbit(False)
     print(f"ATE loop closing on {ate_on:.4f} m, off {ate_off:.4f} m, path {length:.1f} m; loops "
           f"{[(r.kf_id, r.loop_kf_id, round(r.S_cur_loop.s, 4), r.n_matches) for r in closed]}; "
           f"relocalisation errors {np.round(reloc_err, 4).tolist()} m; {stats}")
-    assert len(closed) >= 1
+    assert len(closed) >= 1 and stats["loops"] == len(closed) and stats_off["loops"] == 0
     assert closed[0].loop_kf_id < 10  # matched against the start of the orbit
     assert stats["tracked"] >= 0.95 * (stats["frames"] - stats["init_frame"])
     assert ate_on <= 0.01 * length

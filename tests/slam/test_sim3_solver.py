@@ -88,3 +88,12 @@ def test_sim3_solver_is_deterministic_for_a_seed():
     b = estimate_sim3(P1, P2, uv1, uv2, lv, lv, K, rng=5)
     np.testing.assert_array_equal(a.S12.matrix(), b.S12.matrix())
     np.testing.assert_array_equal(a.inlier_mask, b.inlier_mask)
+
+
+def test_fixed_scale_gives_a_rigid_transform():
+    rng = np.random.default_rng(3)
+    S12 = Sim3(1.0, Rotation.from_rotvec([0.0, 0.3, 0.1]).as_matrix(), np.array([0.2, 0.1, -0.2]))
+    P1, P2, uv1, uv2, lv, out = scene(rng, S12, outlier_frac=0.2)
+    res = estimate_sim3(P1, P2, uv1, uv2, lv, lv, K, rng=rng, fix_scale=True)
+    assert res.ok and res.S12.s == 1.0
+    check(res, S12)
