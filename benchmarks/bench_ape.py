@@ -22,6 +22,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from _machine import cpu_model
 
 
 def executable(name: str) -> str:
@@ -30,14 +31,6 @@ def executable(name: str) -> str:
     return str(cand) if cand.exists() else (shutil.which(name) or name)
 
 
-def cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
 
 
 def make_pair(folder: Path, n: int, seed: int = 0) -> tuple[Path, Path]:

@@ -30,6 +30,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from _machine import cpu_model
 from scipy.spatial.transform import Rotation  # noqa: E402
 
 from geoexplore.geometry import Sim3, invert, make_T  # noqa: E402
@@ -39,14 +40,6 @@ from geoexplore.slam.sim3_solver import estimate_sim3  # noqa: E402
 K = np.array([[400.0, 0.0, 320.0], [0.0, 400.0, 180.0], [0.0, 0.0, 1.0]])
 
 
-def cpu_model():
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
 
 
 def timeit(fn, repeat):

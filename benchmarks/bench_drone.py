@@ -11,20 +11,11 @@ import time
 
 import numpy as np
 import trimesh
+from _machine import cpu_model
 
 from geoexplore.messages import VelocityCommand
 from geoexplore.sim.collision import CollisionWorld, level_pose
 from geoexplore.sim.drone import Drone, DroneConfig
-
-
-def cpu_model() -> str:
-    try:
-        for line in open("/proc/cpuinfo"):
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
 
 
 def box_room(n_boxes=40, seed=0):

@@ -11,26 +11,17 @@ shared while this runs, so wall-clock figures (realtime factor) are pessimistic.
 
 import argparse
 import json
-import os
-import platform
 import statistics
 import sys
 import time
+
+from _machine import machine_line
 
 DEFAULT_MAX_TIME = {"room": 150.0, "maze": 300.0, "testworld": 900.0}
 
 
 def machine() -> str:
-    cpu = platform.processor() or "?"
-    try:
-        with open("/proc/cpuinfo") as fh:
-            for line in fh:
-                if line.startswith("model name"):
-                    cpu = line.split(":", 1)[1].strip()
-                    break
-    except OSError:
-        pass
-    return f"{cpu}, {os.cpu_count()} cores, Python {platform.python_version()}"
+    return machine_line()
 
 
 def run_one(world, policy, seed, max_time):

@@ -15,21 +15,13 @@ import tempfile
 import time
 from pathlib import Path
 
+from _machine import cpu_model
+
 from geoexplore.cli.main import main as cli_main
 from geoexplore.sim.collision import collision_world_for
 from geoexplore.sim.patterns import PatternConfig, pattern_trajectory
 from geoexplore.sim.recorder import RecordConfig, record_sequence
 from geoexplore.sim.world import load_world
-
-
-def cpu_model() -> str:
-    try:
-        for line in open("/proc/cpuinfo"):
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
 
 
 def main():

@@ -23,6 +23,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from _machine import cpu_model
+
 from geoexplore.geometry.cuboid import Cuboid  # noqa: E402
 from geoexplore.geometry.transforms import T_BODY_CAM  # noqa: E402
 from geoexplore.mapping.frontiers import FrontierTracker  # noqa: E402
@@ -30,16 +32,6 @@ from geoexplore.mapping.occupancy import OccupancyMap  # noqa: E402
 from geoexplore.mapping.synthetic import BoxRoom, depth_scan, random_room  # noqa: E402
 from geoexplore.planning.policies import PolicyConfig, make_planner  # noqa: E402
 from geoexplore.planning.snapshot import PlannerSnapshot  # noqa: E402
-
-
-def cpu_model() -> str:
-    try:
-        for line in open("/proc/cpuinfo"):
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
 
 
 def pose(p, yaw):

@@ -11,8 +11,6 @@ Markdown tables (thesis Table 3 style) with the machine.
 """
 
 import argparse
-import os
-import platform
 import subprocess
 import sys
 import tempfile
@@ -20,22 +18,11 @@ import time
 from pathlib import Path
 
 import numpy as np
+from _machine import machine_line
 
 
 def machine() -> str:
-    cpu = platform.processor() or ""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    try:
-        load = os.getloadavg()[0]
-    except OSError:
-        load = float("nan")
-    return f"{cpu}, {os.cpu_count()} cores, Python {platform.python_version()}, load average {load:.1f}"
+    return machine_line()
 
 
 def record_room(out: Path, duration=None) -> Path:

@@ -32,6 +32,8 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from _machine import cpu_model  # noqa: E402
+
 from geoexplore.geometry import make_T  # noqa: E402
 from geoexplore.geometry.transforms import T_BODY_CAM  # noqa: E402
 from geoexplore.slam.bow import DEFAULT_VOCABULARY, Vocabulary  # noqa: E402
@@ -144,14 +146,6 @@ def evaluate(voc: Vocabulary, n_places: int, seed: int, taus=(0.10, 0.12, 0.14, 
             "neg_median": float(np.median(neg)), "neg_p99": float(np.quantile(neg, 0.99)), "n": len(qs)}
 
 
-def cpu_model():
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
 
 
 def main(argv=None):

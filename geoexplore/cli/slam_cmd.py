@@ -3,6 +3,7 @@
 ::
 
     geoexplore slam SEQUENCE_DIR --out DIR [--downscale F] [--max-frames N] [--seed S] [--evaluate]
+                    [--save-map FILE.npz] [--load-map FILE.npz [--localize]]
 
 Writes ``trajectory.txt`` and ``keyframes.txt`` (TUM, camera poses in the SLAM frame),
 ``map.ply``, ``timing.csv`` and ``stats.json`` atomically into ``DIR``. Cheap to import:
@@ -35,6 +36,10 @@ def add_parser(sub):
                    help="ATE after Sim(3) against the sequence's ground truth (+ cloud accuracy with gt_cloud.ply)")
     p.add_argument("--skip-missing", action="store_true", help="drop listed images that are missing on disk")
     p.add_argument("--camera", default="cam0", help="EuRoC camera folder (default cam0)")
+    p.add_argument("--save-map", default=None, metavar="FILE.npz", help="write the final map (docs/slam_backend.md)")
+    p.add_argument("--load-map", default=None, metavar="FILE.npz", help="start from a map saved with --save-map")
+    p.add_argument("--localize", action="store_true",
+                   help="localisation only: track against the --load-map map, frozen (no new keyframes/points)")
     p.set_defaults(run=run)
 
 
@@ -114,11 +119,14 @@ def run(args) -> int:
         raise InputFormatError(msg) from exc
     if seq.missing_images():
         log.warning("%s: skipped %d listed but missing images", args.sequence, len(seq.missing_images()))
+    if args.localize and not args.load_map:
+        raise SlamError("--localize needs --load-map FILE.npz (a map to localise against)")
     config = SlamConfig(orb=OrbConfig(n_features=args.features, method=args.extractor), seed=args.seed,
-                        local_ba=not args.no_local_ba)
+                        local_ba=not args.no_local_ba, localization_only=args.localize)
     bar, progress = _progress_bar()
     try:
-        result = run_sequence(seq, config, downscale=args.downscale, max_frames=args.max_frames, progress=progress)
+        result = run_sequence(seq, config, downscale=args.downscale, max_frames=args.max_frames, progress=progress,
+                              load_map=args.load_map, save_map=args.save_map)
     finally:
         if bar is not None:
             bar.close()

@@ -31,19 +31,21 @@ GT_COLOR = "0.35"
 MAX_SCATTER = 60_000  # points drawn per cloud; more only slows the PNG down
 
 
-def _figure(w: float, h: float):
+def new_figure(w: float, h: float, dpi: int = 110):
+    """A headless matplotlib Figure (Agg canvas, no pyplot state), ``w`` x ``h`` inches."""
     from geoexplore.errors import require
 
     require("matplotlib", "matplotlib")
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    fig = Figure(figsize=(w, h), dpi=110, layout="constrained")
+    fig = Figure(figsize=(w, h), dpi=dpi, layout="constrained")
     FigureCanvasAgg(fig)
     return fig
 
 
-def _png(fig) -> bytes:
+def figure_png(fig) -> bytes:
+    """The figure as PNG bytes (for atomic writes)."""
     buf = io.BytesIO()
     fig.savefig(buf, format="png")
     return buf.getvalue()
@@ -66,7 +68,7 @@ def plot_trajectories(gt_xyz, estimates: Sequence[tuple[str, np.ndarray]], title
     estimates : sequence of (name, (m, 3) float64)
         Aligned estimated positions.
     """
-    fig = _figure(13, 4.4)
+    fig = new_figure(13, 4.4)
     axes = fig.subplots(1, 3)
     views = (("x", "y", 0, 1), ("x", "z", 0, 2), ("y", "z", 1, 2))
     colors = _colors(len(estimates))
@@ -85,7 +87,7 @@ def plot_trajectories(gt_xyz, estimates: Sequence[tuple[str, np.ndarray]], title
     axes[0].legend(loc="best", fontsize=8)
     if title:
         fig.suptitle(title)
-    return _png(fig)
+    return figure_png(fig)
 
 
 def plot_error_over_time(curves: Sequence[tuple[str, np.ndarray, np.ndarray]], boundaries=(),
@@ -100,7 +102,7 @@ def plot_error_over_time(curves: Sequence[tuple[str, np.ndarray, np.ndarray]], b
     boundary_names : sequence of str
         Names of all k + 1 sequences, written at the top of each segment.
     """
-    fig = _figure(11, 4.2)
+    fig = new_figure(11, 4.2)
     ax = fig.subplots()
     for (name, t, e), c in zip(curves, _colors(len(curves))):
         ax.plot(np.asarray(t), np.asarray(e), color=c, lw=0.9, label=name)
@@ -118,11 +120,11 @@ def plot_error_over_time(curves: Sequence[tuple[str, np.ndarray, np.ndarray]], b
     ax.legend(loc="upper right", fontsize=8)
     if title:
         ax.set_title(title)
-    return _png(fig)
+    return figure_png(fig)
 
 
 def _boxplot(groups: Sequence[tuple[str, np.ndarray]], ylabel: str, title: str) -> bytes:
-    fig = _figure(max(4.0, 1.3 * len(groups) + 2), 4.2)
+    fig = new_figure(max(4.0, 1.3 * len(groups) + 2), 4.2)
     ax = fig.subplots()
     data = [np.asarray(v, dtype=np.float64) for _, v in groups]
     bp = ax.boxplot(data, showfliers=True, patch_artist=True, flierprops={"markersize": 2, "alpha": 0.4})
@@ -135,7 +137,7 @@ def _boxplot(groups: Sequence[tuple[str, np.ndarray]], ylabel: str, title: str) 
     ax.grid(True, axis="y", lw=0.3)
     if title:
         ax.set_title(title)
-    return _png(fig)
+    return figure_png(fig)
 
 
 def plot_ape_boxplot(groups: Sequence[tuple[str, np.ndarray]], title: str = "") -> bytes:
@@ -164,7 +166,7 @@ def plot_cloud_topdown(gt_points, estimates: Sequence[tuple[str, np.ndarray]], s
     n = max(len(estimates), 1)
     ncols = min(n, 3)
     nrows = -(-n // ncols)
-    fig = _figure(5.0 * ncols, 4.8 * nrows)
+    fig = new_figure(5.0 * ncols, 4.8 * nrows)
     axes = np.atleast_1d(fig.subplots(nrows, ncols)).ravel()
     for ax in axes[len(estimates):]:
         ax.set_visible(False)
@@ -180,4 +182,4 @@ def plot_cloud_topdown(gt_points, estimates: Sequence[tuple[str, np.ndarray]], s
         ax.legend(loc="upper right", fontsize=8, markerscale=8)
     if title:
         fig.suptitle(title)
-    return _png(fig)
+    return figure_png(fig)

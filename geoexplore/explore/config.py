@@ -85,7 +85,7 @@ class ExploreConfig:
     max_range: float | None = None
     oracle_scan_rate_hz: float = 5.0
     oracle_stride_px: int | None = None
-    replan_period_s: float = 1.0
+    replan_period_s: float = 0.5
     coverage_period_s: float = 1.0
     stuck_after_s: float = 20.0
     no_init_after_s: float = 30.0

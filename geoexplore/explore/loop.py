@@ -27,6 +27,7 @@ import numpy as np
 
 from geoexplore.errors import ExploreError
 from geoexplore.explore.config import ExploreConfig
+from geoexplore.explore.oracle import Scan
 from geoexplore.geometry.transforms import T_BODY_CAM, yaw_matrix
 
 log = logging.getLogger(__name__)
@@ -156,6 +157,7 @@ class Explorer:
         self._empty_since = None
         self._last_failure = ""
         self._failed = False
+        self._recovering = False  # a back-off or retrace ran since the last replan
         self._last_points = np.zeros((0, 3))
         self._est = self.world.start_pose.copy() if self.slam is None else None
         self._last_est = self.world.start_pose.copy()
@@ -227,6 +229,26 @@ class Explorer:
             out.append(r.changed_keys)
         return out
 
+    def _bumper_scan(self, T_ctrl, cmd) -> None:
+        """The bumper is a sensor too: mark the contact as occupied, so the planner does not send the
+        drone into the same unseen obstacle again (thin structures such as ladder rungs give SLAM
+        few points). The contact lies one body radius ahead along the commanded motion."""
+        c, s_ = np.cos(self.drone.yaw), np.sin(self.drone.yaw)
+        v = np.array([c * cmd.vx - s_ * cmd.vy, s_ * cmd.vx + c * cmd.vy, cmd.vz])
+        n = float(np.linalg.norm(v))
+        if n < 1e-6:
+            return
+        u = v / n
+        p = T_ctrl[:3, 3]
+        a = np.cross(u, [0.0, 0.0, 1.0] if abs(u[2]) < 0.9 else [1.0, 0.0, 0.0])
+        a /= np.linalg.norm(a)
+        b = np.cross(u, a)
+        r = self.drone.config.body.radius + 0.5 * self.map.resolution
+        offs = [(i, j) for i in (-1, 0, 1) for j in (-1, 0, 1)]
+        pts = np.array([p + r * u + self.map.resolution * (i * a + j * b) for i, j in offs])
+        for _ in range(3):  # three hits: later rays through it need seven misses to clear it again
+            self._insert(Scan(pts, p.copy(), self.stamp))
+
     def measure_coverage(self) -> float:
         """Coverage of the current map against ground truth (report only)."""
         return self.coverage_eval.coverage(self.map)
@@ -271,11 +293,17 @@ class Explorer:
             if colliding:
                 cmd = self.follower.command(t, T_ctrl, True, TrackingStatus.OK)
         else:
-            busy = self.follower.mode in (FollowerMode.BACKOFF, FollowerMode.RETRACE) or status == TrackingStatus.LOST
+            recovering = self.follower.mode in (FollowerMode.BACKOFF, FollowerMode.RETRACE)
+            self._recovering = self._recovering or recovering
+            busy = recovering or status == TrackingStatus.LOST
             # after a failure only the periodic check asks again (a failing replan can cost several RRT* runs)
             idle = self.follower.done and self._planner_cmd is None and not self._failed
             need = self.follower.needs_replan or idle or t + 1e-9 >= self._next_replan
             if need and not busy and not colliding:
+                if self._recovering and hasattr(self.planner, "invalidate"):
+                    # the path that led into the bumper may still look valid in the map: drop it
+                    self.planner.invalidate()
+                self._recovering = False
                 self._replan(t, T_ctrl, colliding, status)
             cmd_f = self.follower.command(t, T_ctrl, colliding, status)
             if self.follower.mode in (FollowerMode.BACKOFF, FollowerMode.RETRACE) or colliding:
@@ -298,6 +326,7 @@ class Explorer:
         if now_colliding and not self._was_colliding:  # an event: the rising edge of /colliding
             self.collisions += 1
             log.info("t=%.2f: collision at %s", t, np.round(p, 2).tolist())
+            self._bumper_scan(T_ctrl, cmd)
         self._was_colliding = now_colliding
 
         # --- bookkeeping: reward, trajectories, coverage, termination

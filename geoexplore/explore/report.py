@@ -22,6 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
+from geoexplore.eval.plots import figure_png, new_figure
+
 #: Fields every report.json carries.
 REQUIRED_FIELDS = ("coverage", "surface_coverage", "collisions", "sim_time_s", "wall_time_s", "realtime_factor",
                    "path_length_m", "ate_rmse_m", "tracking_lost_events", "reward", "terminated")
@@ -151,26 +153,9 @@ def _coverage_csv(rows) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _figure(w, h):
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=(w, h), dpi=100, layout="constrained")
-    FigureCanvasAgg(fig)
-    return fig
-
-
-def _png(fig) -> bytes:
-    import io
-
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png")
-    return buf.getvalue()
-
-
 def plot_coverage(rows, title: str = "") -> bytes:
     """PNG bytes: coverage (%) over simulated time."""
-    fig = _figure(6.0, 3.6)
+    fig = new_figure(6.0, 3.6, dpi=100)
     ax = fig.add_subplot(1, 1, 1)
     if rows:
         t = np.array([r[0] for r in rows])
@@ -183,7 +168,7 @@ def plot_coverage(rows, title: str = "") -> bytes:
     ax.set_ylim(0, 100)
     ax.set_title(title)
     ax.grid(alpha=0.3)
-    return _png(fig)
+    return figure_png(fig)
 
 
 def plot_topdown(occ_map, omega, gt_xyz, est_xyz, title: str = "") -> bytes:
@@ -192,7 +177,7 @@ def plot_topdown(occ_map, omega, gt_xyz, est_xyz, title: str = "") -> bytes:
     Occupied voxels within 0.3 m of Ω's floor and ceiling are left out, so the floor and the
     ceiling do not hide the obstacles at flight height.
     """
-    fig = _figure(6.4, 6.0)
+    fig = new_figure(6.4, 6.0, dpi=100)
     ax = fig.add_subplot(1, 1, 1)
     res = occ_map.resolution
     lo, hi = omega.lo_array, omega.hi_array
@@ -221,7 +206,7 @@ def plot_topdown(occ_map, omega, gt_xyz, est_xyz, title: str = "") -> bytes:
     ax.set_ylabel("y [m]")
     ax.set_title(title)
     ax.legend(loc="upper right", fontsize=8)
-    return _png(fig)
+    return figure_png(fig)
 
 
 def write_run_directory(explorer, data: dict, out_dir, overwrite: bool = False) -> Path:

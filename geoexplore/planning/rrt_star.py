@@ -217,7 +217,9 @@ def _rrt_star(checker: CollisionChecker, start: np.ndarray, goal: np.ndarray, cf
 
     with _ompl_log_level(ou, ou.LOG_NONE):
         ou.RNG.setSeed(int(seed))
-    with _ompl_log_level(ou, ou.LOG_WARN):
+    # LOG_ERROR, not LOG_WARN: the simplifier warns that a path "may slightly touch on an invalid
+    # region" on the console; every returned path is re-checked at 0.1 m below, so the warning is noise
+    with _ompl_log_level(ou, ou.LOG_ERROR):
         space = ob.RealVectorStateSpace(3)
         bounds = ob.RealVectorBounds(3)
         for i in range(3):

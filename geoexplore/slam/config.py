@@ -169,6 +169,9 @@ class SlamConfig:
         Run GTSAM local bundle adjustment on each new keyframe.
     loop_closing : bool
         Run place recognition and loop closing when the back end provides it.
+    localization_only : bool
+        Track against a loaded, frozen map (:meth:`Slam.load_map`): relocalise, then track, but never
+        initialise, insert keyframes or create points (ORB-SLAM's localisation mode).
     """
 
     orb: OrbConfig = field(default_factory=OrbConfig)
@@ -178,3 +181,4 @@ class SlamConfig:
     seed: int = 0
     local_ba: bool = True
     loop_closing: bool = True
+    localization_only: bool = False

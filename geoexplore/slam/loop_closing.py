@@ -63,7 +63,9 @@ class LoopConfig:
     essential_min_weight : int
         Covisibility edges kept in the essential graph (100 shared points).
     pose_graph_iterations, global_ba_iterations : int
-        20 and 10.
+        20 and 3. ORB-SLAM runs 10 GBA iterations; here GBA runs synchronously, and on the room orbit's
+        loop (75 keyframes, 39 158 observations) 3 iterations reach the same reprojection RMS as 10
+        (0.9202 vs 0.9200 px) in 0.93 s instead of 1.64 s (docs/benchmarks/slam.md).
     global_ba : bool
         Run a global BA after the pose graph.
     seed : int
@@ -78,7 +80,7 @@ class LoopConfig:
     essential_min_weight: int = 100
     pose_graph_iterations: int = 20
     global_ba: bool = True
-    global_ba_iterations: int = 10
+    global_ba_iterations: int = 3
     seed: int = 0
 
 

@@ -85,9 +85,12 @@ class Slam:
     camera : geoexplore.geometry.PinholeCamera
         Intrinsics and distortion of the images that will be passed to :meth:`track`.
     config : SlamConfig
+    map : Map, optional
+        Start from this map (e.g. from :func:`geoexplore.slam.map_io.load_map`) instead of an empty one:
+        the first frames relocalise in it. With ``config.localization_only`` the map stays frozen.
     """
 
-    def __init__(self, camera, config: SlamConfig | None = None):
+    def __init__(self, camera, config: SlamConfig | None = None, map: Map | None = None):  # noqa: A002
         config = config if config is not None else SlamConfig()
         for attr in ("K", "width", "height", "undistort_pixels"):
             if not hasattr(camera, attr):
@@ -106,7 +109,10 @@ class Slam:
         self._init_time_s = None
         self._t_first = None
         self.loops = 0
+        self._map_db = None  # keyframe database of a loaded map, for relocalisation without a loop closer
         self._start_map()
+        if map is not None:
+            self._adopt_map(map)
 
     # --- map lifecycle -----------------------------------------------------------------------
     def _start_map(self) -> None:
@@ -129,6 +135,71 @@ class Slam:
         self._kf_cache: dict[int, np.ndarray] = {}
         self._kf_parent: dict[int, int] = {}
         self._kf_rel: dict[int, tuple] = {}  # culled kf -> (parent id, T_kf_parent)
+
+    def _adopt_map(self, m: Map) -> None:
+        """Replace the current (empty) map by ``m``: index its keyframes and wait to relocalise in it."""
+        if not isinstance(m, Map):
+            raise SlamError(f"map must be a geoexplore.slam.map.Map, got {type(m).__name__}")
+        if not m.keyframes:
+            raise SlamError("map has no keyframes; there is nothing to localise against")
+        self.maps[-1] = m
+        self.map = m
+        self.mapper = LocalMapper(m, self.K, self.config.mapping, self.config.local_ba)
+        self.loop_closer = self._make_loop_closer(m) if self.config.loop_closing else None
+        try:
+            from geoexplore.slam.bow import Vocabulary
+            from geoexplore.slam.map_io import database_for_map
+
+            if getattr(self, "_vocabulary", None) is None:
+                self._vocabulary = Vocabulary.load()
+            self._map_db = database_for_map(m, self._vocabulary)
+            if self.loop_closer is not None:
+                self.loop_closer.database = self._map_db
+        except ImportError as exc:  # relocalisation then falls back to the latest keyframes
+            log.warning("place recognition unavailable for the loaded map: %s", exc)
+        kids = sorted(m.keyframes)
+        # spanning tree for trajectory bookkeeping: each keyframe hangs on the previous one
+        self._kf_parent = {k: (kids[i - 1] if i else k) for i, k in enumerate(kids)}
+        self._cache_keyframes()
+        self.state = "lost"
+
+    def load_map(self, path) -> "Slam":
+        """Load a map saved by :meth:`save_map` and relocalise in it from the next frame on.
+
+        Must be called before the first :meth:`track`. The map's camera matrix must equal this camera's
+        (its keypoints are pixels of that camera).
+
+        Raises
+        ------
+        SlamError
+            Frames were already tracked, or the map was made with another camera matrix.
+        InputFormatError
+            The file is not a readable geoexplore map.
+        """
+        from geoexplore.slam.map_io import load_map
+
+        if self._records:
+            raise SlamError(f"load_map({path}): call it before the first frame, {len(self._records)} tracked")
+        m, meta = load_map(path)
+        K_map = meta.get("K")
+        if K_map is not None and not np.allclose(K_map, self.K, rtol=1e-6, atol=1e-6):
+            raise SlamError(f"{path}: map camera matrix {np.round(K_map, 3).tolist()} differs from this camera's "
+                            f"{np.round(self.K, 3).tolist()}")
+        self._adopt_map(m)
+        return self
+
+    def save_map(self, path, metadata: dict | None = None):
+        """Write the current map to ``path`` (``.npz``, format in docs/slam_backend.md), atomically.
+
+        Returns
+        -------
+        pathlib.Path
+        """
+        from geoexplore.slam.map_io import save_map
+
+        meta = {"width": int(self.camera.width), "height": int(self.camera.height)}
+        meta.update(metadata or {})
+        return save_map(path, self.map, self.K, metadata=meta)
 
     def _make_loop_closer(self, m):
         """The back end's loop closer (BoW place recognition, Sim(3), pose graph) for map ``m``, or None."""
@@ -218,6 +289,10 @@ class Slam:
         if self._t_first is None:
             self._t_first = time.perf_counter()
         if self.state == "not_initialized":
+            if self.config.localization_only:  # nothing to localise against, and no map may be made
+                result = TrackResult("not_initialized", None, 0, False, timestamp, self.map_id)
+                self._record(result, None)
+                return result
             return self._initialize(img, timestamp, timer)
         with timer("extraction"):
             feats = self.extractor(img)
@@ -269,7 +344,8 @@ class Slam:
             self._velocity = None
         self._lost_since = None
         frames_since = self._frame_index - self._last_kf_index
-        if need_new_keyframe(frame, self._ref_kf, self.map, n_inl, frames_since, cfg):
+        if not self.config.localization_only and need_new_keyframe(frame, self._ref_kf, self.map, n_inl,
+                                                                   frames_since, cfg):
             t_kf = time.perf_counter()
             kf = self._insert_keyframe(frame)
             dt = 1e3 * (time.perf_counter() - t_kf)
@@ -294,6 +370,10 @@ class Slam:
         if self._lost_since is None:
             self._lost_since = self._frame_index
         n_kf = len(self.map.keyframes)
+        if self.config.localization_only:  # the map is frozen: keep relocalising in it
+            self.state = "lost"
+            self._records.append((timestamp, "lost", self.map_id, -1, None))
+            return TrackResult("lost", None, 0, False, timestamp, self.map_id)
         if n_kf <= 5 and self.state != "lost":
             # ORB-SLAM: lost right after initialisation -> the map is not worth keeping
             log.info("frame %d: tracking lost with %d keyframes; reinitialising", self._frame_index, n_kf)
@@ -314,10 +394,11 @@ class Slam:
     def _relocalize(self, frame: Frame):
         """BoW candidates from the loop closer's keyframe database, else the recent keyframes."""
         seed = self.config.seed + self._frame_index
-        if self.loop_closer is not None and len(self.loop_closer.database.ids()) > 0:
+        db = self.loop_closer.database if self.loop_closer is not None else self._map_db
+        if db is not None and len(db.ids()) > 0:
             from geoexplore.slam.relocalization import relocalize as bow_relocalize
 
-            r = bow_relocalize(frame.features, self.map, self.loop_closer.database, self.K, seed=seed)
+            r = bow_relocalize(frame.features, self.map, db, self.K, seed=seed)
             if r.ok and r.kf_id in self.map.keyframes:
                 frame.point_ids = np.asarray(r.point_ids, np.int64).copy()
                 frame.T_cam_world = np.asarray(r.T_cam_world, np.float64)
@@ -584,7 +665,7 @@ class SequenceRun:
 
 
 def run_sequence(sequence, config: SlamConfig | None = None, downscale: float = 1.0, max_frames=None,
-                 progress=None) -> SequenceRun:
+                 progress=None, load_map=None, save_map=None) -> SequenceRun:
     """Run the SLAM over a :class:`geoexplore.io.sequences.Sequence` (EuRoC ASL or TUM).
 
     Parameters
@@ -596,6 +677,10 @@ def run_sequence(sequence, config: SlamConfig | None = None, downscale: float = 
     max_frames : int, optional
         Use only the first N frames.
     progress : callable(done, total), optional
+    load_map : path, optional
+        Start from this saved map (:meth:`Slam.load_map`); with ``config.localization_only`` it stays frozen.
+    save_map : path, optional
+        Write the final map there (:meth:`Slam.save_map`).
 
     Raises
     ------
@@ -615,6 +700,8 @@ def run_sequence(sequence, config: SlamConfig | None = None, downscale: float = 
         raise SlamError(f"downscale must be > 0, got {downscale}")
     camera = sequence.camera if downscale == 1.0 else sequence.camera.scaled(downscale)
     slam = Slam(camera, config)
+    if load_map is not None:
+        slam.load_map(load_map)
     results = []
     unreadable = 0
     for i in range(n):
@@ -641,5 +728,8 @@ def run_sequence(sequence, config: SlamConfig | None = None, downscale: float = 
     stats = slam.stats()
     stats["frames"] = n
     stats["unreadable"] = unreadable
+    stats["localization_only"] = bool(config.localization_only)
+    if save_map is not None:
+        slam.save_map(save_map, metadata={"sequence": str(sequence.name)})
     return SequenceRun(tuple(results), slam.trajectory(), slam.keyframe_trajectory(), slam.map_points(),
                        tuple(slam.timings()), stats, camera)

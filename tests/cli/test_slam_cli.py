@@ -152,3 +152,22 @@ def test_output_frame_convention(room_seq, tmp_path):
     assert main(["slam", str(room_seq), "--out", str(out), "--max-frames", "25"]) == 0
     kf = read_tum(out / "keyframes.txt")
     assert np.allclose(kf.poses_se3[0], np.eye(4), atol=1e-6)
+
+
+def test_save_map_then_localize(room_seq, tmp_path, capsys):
+    """--save-map writes a map; --load-map --localize tracks the same sequence against it, frozen."""
+    mp = tmp_path / "room.npz"
+    assert main(["slam", str(room_seq), "--out", str(tmp_path / "a"), "--save-map", str(mp)]) == 0
+    assert mp.is_file()
+    first = json.loads((tmp_path / "a" / "stats.json").read_text())
+    assert main(["slam", str(room_seq), "--out", str(tmp_path / "b"), "--load-map", str(mp), "--localize",
+                 "--evaluate"]) == 0
+    st = json.loads((tmp_path / "b" / "stats.json").read_text())
+    assert st["localization_only"] and st["keyframes"] == first["keyframes"]
+    assert st["map_points"] == first["map_points"]
+    assert st["tracked"] >= 0.9 * st["frames"]
+    ev = json.loads((tmp_path / "b" / "evaluation.json").read_text())
+    assert ev["ate_rmse_percent_of_path"] < 1.0
+    capsys.readouterr()
+    assert main(["slam", str(room_seq), "--out", str(tmp_path / "c"), "--localize"]) == 1
+    assert "--load-map" in capsys.readouterr().err

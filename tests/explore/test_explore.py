@@ -203,3 +203,12 @@ def test_real_life_mode_uses_no_ground_truth_and_still_aligns():
     assert d["slam"]["alignment_scale"] is not None
     assert d["ate_rmse_m"] is not None and d["ate_rmse_m"] <= 0.30
     assert d["collisions"] == 0
+
+
+def test_a_collision_marks_the_contact_in_the_map(room):
+    ex = Explorer(ExploreConfig(world="room", mode="oracle", max_time_s=1.0), world=room)
+    T = ex.drone.T_world_body
+    ex._bumper_scan(T, VelocityCommand(vx=0.5))  # the start faces +x: the contact is 0.3 m ahead
+    contact = T[:3, 3] + np.array([0.25 + 0.05, 0.0, 0.0])
+    assert ex.map.state_at(contact[None])[0] == 1
+    assert ex.map.log_odds_at(contact[None])[0] > 2.0  # three hits: a few rays through it do not clear it

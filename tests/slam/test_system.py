@@ -181,3 +181,58 @@ def test_long_loss_starts_a_new_map(room60):
     # the accessors keep reporting the map with most tracked frames
     assert len(slam.keyframe_trajectory()) == n_kf
     assert len(slam.trajectory()) == sum(r.tracked for r in results)
+
+
+def test_save_load_and_localize_in_a_frozen_map(room60, tmp_path):
+    """Map the first 50 frames, save; a localisation-only Slam relocalises and tracks in the frozen map."""
+    from dataclasses import replace
+
+    stamps, imgs, poses = room60
+    slam, _ = run(imgs[:50], stamps[:50])
+    path = slam.save_map(tmp_path / "room.npz")
+    n_kf, pts = len(slam.map.keyframes), slam.map_points().copy()
+    kf_poses = {k: kf.T_cam_world.copy() for k, kf in slam.map.keyframes.items()}
+    # the mapping run's SLAM -> world similarity, to judge the localised poses in metres
+    traj = slam.trajectory()
+    S = umeyama(traj.positions_xyz, poses[np.searchsorted(stamps, traj.timestamps), :3, 3], with_scale=True)
+
+    loc = Slam(ARDRONE_FRONT, replace(SlamConfig(), localization_only=True)).load_map(path)
+    order = list(range(45, 5, -1))  # fly the mapped stretch backwards: only relocalisation can start it
+    results = [loc.track(imgs[i], stamps[i]) for i in order]
+    assert results[0].state == "relocalized"
+    assert np.mean([r.tracked for r in results]) >= 0.9
+    assert not any(r.is_keyframe for r in results)
+    # frozen: no keyframe, point or pose changed
+    assert len(loc.map.keyframes) == n_kf and np.array_equal(loc.map_points(), pts)
+    assert all(np.array_equal(kf.T_cam_world, kf_poses[k]) for k, kf in loc.map.keyframes.items())
+    err = [np.linalg.norm(S.apply(r.T_world_cam[None, :3, 3])[0] - poses[i][:3, 3])
+           for i, r in zip(order, results) if r.tracked]
+    assert np.median(err) < 0.03, f"median position error {np.median(err):.4f} m"
+    assert loc.stats()["keyframes"] == n_kf
+
+    # a mapping run may continue from the loaded map: it relocalises, then adds keyframes
+    cont = Slam(ARDRONE_FRONT, SlamConfig(), map=loc.map)
+    assert cont.track(imgs[40], stamps[40]).state == "relocalized"
+
+
+def test_localization_only_without_map_never_initialises(room60):
+    from dataclasses import replace
+
+    stamps, imgs, _ = room60
+    slam, results = run(imgs[:20], stamps[:20], replace(SlamConfig(), localization_only=True))
+    assert all(r.state == "not_initialized" for r in results)
+    assert len(slam.map.keyframes) == 0 and len(slam.map_points()) == 0
+
+
+def test_load_map_errors(room60, tmp_path):
+    stamps, imgs, _ = room60
+    slam, _ = run(imgs[:30], stamps[:30])
+    path = slam.save_map(tmp_path / "m.npz")
+    with pytest.raises(SlamError, match="before the first frame"):
+        slam.load_map(path)
+    with pytest.raises(SlamError, match="camera matrix"):
+        Slam(ARDRONE_FRONT.scaled(0.5)).load_map(path)
+    from geoexplore.slam.map import Map
+
+    with pytest.raises(SlamError, match="no keyframes"):
+        Slam(ARDRONE_FRONT, map=Map())
