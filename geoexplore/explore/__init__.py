@@ -7,7 +7,7 @@ load the simulator, mapping and planning layers on first use::
     report = run_exploration(ExploreConfig(world="room", mode="oracle", max_time_s=60), out_dir="runs/x")
 """
 
-import importlib
+from geoexplore._lazy import lazy_exports
 
 _EXPORTS = {
     "ExploreConfig": "geoexplore.explore.config",
@@ -18,17 +18,4 @@ _EXPORTS = {
     "default_out_dir": "geoexplore.explore.run",
 }
 
-__all__ = sorted(_EXPORTS)
-
-
-def __getattr__(name):
-    mod = _EXPORTS.get(name)
-    if mod is None:
-        raise AttributeError(f"module 'geoexplore.explore' has no attribute {name!r}")
-    value = getattr(importlib.import_module(mod), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__():
-    return __all__
+__getattr__, __dir__, __all__ = lazy_exports(__name__, _EXPORTS)

@@ -4,7 +4,7 @@ Importing this package is cheap: the numba-backed modules load on first attribut
 See docs/mapping.md.
 """
 
-import importlib
+from geoexplore._lazy import lazy_exports
 
 _EXPORTS = {
     "OccupancyMap": "geoexplore.mapping.occupancy",
@@ -39,17 +39,4 @@ _EXPORTS = {
     "viewpoints_for_clusters": "geoexplore.mapping.viewpoints",
 }
 
-__all__ = sorted(_EXPORTS)
-
-
-def __getattr__(name):
-    mod = _EXPORTS.get(name)
-    if mod is None:
-        raise AttributeError(f"module 'geoexplore.mapping' has no attribute {name!r}")
-    value = getattr(importlib.import_module(mod), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__():
-    return __all__
+__getattr__, __dir__, __all__ = lazy_exports(__name__, _EXPORTS)

@@ -4,7 +4,7 @@ Names are loaded on first use (``from geoexplore.planning import make_planner``)
 the package stays cheap: fcl, numba and OMPL load only with the modules that need them.
 """
 
-import importlib
+from geoexplore._lazy import lazy_exports
 
 _EXPORTS = {
     "PlannerSnapshot": "snapshot", "Path": "snapshot", "PlanFailure": "snapshot", "TrackingStatus": "snapshot",
@@ -17,11 +17,4 @@ _EXPORTS = {
     "RewardTracker": "reward", "RewardConfig": "reward", "step_reward": "reward",
 }
 
-__all__ = sorted(_EXPORTS)
-
-
-def __getattr__(name):
-    mod = _EXPORTS.get(name)
-    if mod is None:
-        raise AttributeError(f"module 'geoexplore.planning' has no attribute {name!r}")
-    return getattr(importlib.import_module(f"geoexplore.planning.{mod}"), name)
+__getattr__, __dir__, __all__ = lazy_exports(__name__, _EXPORTS)
