@@ -30,15 +30,6 @@ def make_scans(n_scans, n_points, seed=0):
     return room, poses, scans
 
 
-def octomap_counts(tree, res):
-    occ = free = 0
-    for it in tree.begin_leafs():
-        c = int(round((it.getSize() / res) ** 3))
-        if tree.isNodeOccupied(it):
-            occ += c
-        else:
-            free += c
-    return occ, free
 
 
 def main():
@@ -96,6 +87,8 @@ def main():
     octo = None
     try:
         import octomap
+
+        from geoexplore.mapping.octomap_bt import octree_leaf_counts
     except ImportError:
         octomap = None
     if octomap is not None:
@@ -107,7 +100,7 @@ def main():
             tree.insertPointCloud(p, o, maxrange=args.max_range)
             t_oct.append(time.process_time() - t0)
             w_oct.append(time.perf_counter() - w0)
-        occ, free = octomap_counts(tree, args.res)
+        occ, free = octree_leaf_counts(tree, args.res)
         octo = dict(pps=n_pts / sum(t_oct), wpps=n_pts / sum(w_oct), occ=occ, free=free, mem=tree.memoryUsage())
 
     ours_pps = n_pts / sum(t_ours)

@@ -186,3 +186,21 @@ def read_bt_counts(path) -> tuple[int, int, float]:
     if nodes != size:
         raise InputFormatError(f"{path}: header says {size} nodes, stream has {nodes}")
     return n_occ, n_free, res
+
+
+def octree_leaf_counts(tree, resolution: float) -> tuple[int, int]:
+    """Finest-voxel (occupied, free) counts of an octomap-python ``OcTree``, to compare with ours.
+
+    OctoMap prunes 8 equal children into one leaf, so a leaf of edge ``size`` stands for
+    ``(size / resolution)^3`` finest voxels; :meth:`OccupancyMap.count_occupied` and
+    ``count_free`` count finest voxels. The tree is used duck-typed (``begin_leafs``,
+    ``getSize``, ``isNodeOccupied``): octomap-python is a test/benchmark peer, not a dependency.
+    """
+    occ = free = 0
+    for leaf in tree.begin_leafs():
+        n = int(round((leaf.getSize() / resolution) ** 3))
+        if tree.isNodeOccupied(leaf):
+            occ += n
+        else:
+            free += n
+    return occ, free

@@ -8,22 +8,12 @@ from hypothesis import strategies as st
 from geoexplore.errors import MappingError
 from geoexplore.mapping import OccupancyMap
 from geoexplore.mapping.occupancy import _logit
-from geoexplore.mapping.octomap_bt import read_bt_counts
+from geoexplore.mapping.octomap_bt import octree_leaf_counts, read_bt_counts
 from geoexplore.mapping.synthetic import depth_scan, free_poses, random_room
 
 RES = 0.1
 
 
-def octomap_counts(tree, res):
-    """Finest-voxel counts of an octomap tree: expand pruned leaves as (size / res)^3."""
-    occ = free = 0
-    for it in tree.begin_leafs():
-        c = int(round((it.getSize() / res) ** 3))
-        if tree.isNodeOccupied(it):
-            occ += c
-        else:
-            free += c
-    return occ, free
 
 
 def test_single_ray_semantics():
@@ -115,7 +105,7 @@ def test_agrees_with_octomap(seed):
     for T, pts in zip(poses, scans):
         m.insert_scan(pts, T[:3, 3], max_range=4.0)
         t.insertPointCloud(pts, T[:3, 3].copy(), maxrange=4.0)
-    occ, free = octomap_counts(t, RES)
+    occ, free = octree_leaf_counts(t, RES)
     assert abs(m.count_occupied() - occ) <= 0.005 * occ
     assert abs(m.count_free() - free) <= 0.005 * free
     # and the voxels are the same ones, not just as many
@@ -144,7 +134,7 @@ def test_bt_roundtrip_with_octomap(tmp_path):
     assert read_bt_counts(p)[:2] == (m.count_occupied(), m.count_free())
     t = octomap.OcTree(RES)
     assert t.readBinary(str(p).encode())
-    assert octomap_counts(t, RES) == (m.count_occupied(), m.count_free())
+    assert octree_leaf_counts(t, RES) == (m.count_occupied(), m.count_free())
     # and we read octomap's own file
     q = tmp_path / "octo.bt"
     t.writeBinary(str(q).encode())
@@ -279,7 +269,7 @@ def test_agrees_with_octomap_on_benchmark_scans():
         pts = depth_scan(room, T, 20000, rng, noise=0.005)
         m.insert_scan(pts, T[:3, 3], max_range=10.0)
         t.insertPointCloud(pts, T[:3, 3].copy(), maxrange=10.0)
-    occ, free = octomap_counts(t, RES)
+    occ, free = octree_leaf_counts(t, RES)
     assert abs(m.count_occupied() - occ) <= 0.005 * occ
     assert abs(m.count_free() - free) <= 0.005 * free
     assert m.nbytes <= 3 * t.memoryUsage()
@@ -299,7 +289,7 @@ def test_agrees_exactly_with_octomap_on_voxel_boundaries(seed):
             pts = np.round(rng.uniform(-5, 5, (400, 3)) / res) * res
             m.insert_scan(pts, o, max_range=max_range)
             t.insertPointCloud(pts, o.copy(), maxrange=max_range)
-        assert (m.count_occupied(), m.count_free()) == octomap_counts(t, res)
+        assert (m.count_occupied(), m.count_free()) == octree_leaf_counts(t, res)
 
 
 def test_dense_window_and_distance_grid():

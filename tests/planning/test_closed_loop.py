@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from geoexplore.geometry.cuboid import Cuboid
-from geoexplore.geometry.transforms import T_BODY_CAM
+from geoexplore.geometry.transforms import T_BODY_CAM, make_T, yaw_matrix
 from geoexplore.mapping.frontiers import FrontierTracker
 from geoexplore.mapping.occupancy import OccupancyMap
 from geoexplore.mapping.synthetic import depth_scan, random_room
@@ -20,11 +20,7 @@ pytestmark = pytest.mark.slow
 
 
 def pose(p, yaw):
-    c, s = np.cos(yaw), np.sin(yaw)
-    T = np.eye(4)
-    T[:3, :3] = [[c, -s, 0], [s, c, 0], [0, 0, 1]]
-    T[:3, 3] = p
-    return T
+    return make_T(yaw_matrix(yaw), p)
 
 
 def explore(policy, t_end=60.0, size=(8.0, 8.0, 4.0), seed=1):

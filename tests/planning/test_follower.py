@@ -6,6 +6,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from geoexplore.errors import PlanningError
+from geoexplore.geometry.transforms import make_T, yaw_matrix
 from geoexplore.planning.follower import FollowerConfig, FollowerMode, PathFollower
 from geoexplore.planning.snapshot import Path, TrackingStatus
 
@@ -13,11 +14,7 @@ DT = 0.05
 
 
 def pose(p, yaw):
-    c, s = np.cos(yaw), np.sin(yaw)
-    T = np.eye(4)
-    T[:3, :3] = [[c, -s, 0], [s, c, 0], [0, 0, 1]]
-    T[:3, 3] = p
-    return T
+    return make_T(yaw_matrix(yaw), p)
 
 
 def integrate(p, yaw, cmd, dt=DT):
