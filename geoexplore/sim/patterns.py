@@ -100,12 +100,17 @@ def level_poses(positions, yaw) -> np.ndarray:
     return T
 
 
-def velocity_yaw(stamps, positions, smooth_s: float = 0.5, min_speed: float = 0.05) -> np.ndarray:
-    """(n,) heading along the horizontal direction of travel, unwrapped and smoothed.
+def velocity_yaw(stamps, positions, smooth_s: float = 0.5, min_speed: float = 0.05,
+                 max_rate_deg_s: float | None = 45.0) -> np.ndarray:
+    """(n,) heading along the horizontal direction of travel, unwrapped, rate-limited and smoothed.
 
     Where the horizontal speed is below ``min_speed`` (hovering, vertical moves) the
-    last heading is held, so the yaw never spins on noise. ``smooth_s`` is the
-    standard deviation of a Gaussian smoothing of the unwrapped heading, seconds.
+    last heading is held, so the yaw never spins on noise. The heading then follows the
+    direction of travel at most ``max_rate_deg_s`` (None: unlimited): a slow, wobbly flight
+    such as EuRoC V1_01 turns its velocity direction at up to 340 deg/s, which no pilot flies
+    and which leaves a monocular camera rotating almost in place (the real V1_01 flight's
+    99th percentile is 67 deg/s). ``smooth_s`` is the standard deviation of a Gaussian
+    smoothing of the result, seconds.
     """
     from scipy.ndimage import gaussian_filter1d
 
@@ -123,15 +128,29 @@ def velocity_yaw(stamps, positions, smooth_s: float = 0.5, min_speed: float = 0.
     idx = np.maximum.accumulate(idx)  # hold the last good heading ...
     idx[idx < 0] = np.flatnonzero(ok)[0]  # ... and the first one before any motion
     yaw = np.unwrap(yaw[idx])
+    if max_rate_deg_s is not None:
+        if not (max_rate_deg_s > 0):
+            raise SimError(f"max_rate_deg_s must be > 0, got {max_rate_deg_s!r}")
+        yaw = _rate_limited(t, yaw, math.radians(max_rate_deg_s))
     dt = float(np.median(np.diff(t)))
     if smooth_s > 0 and dt > 0:
         yaw = gaussian_filter1d(yaw, smooth_s / dt, mode="nearest")
     return yaw
 
 
-def with_velocity_heading(traj: Trajectory, smooth_s: float = 0.5) -> Trajectory:
-    """The same positions with level attitude and yaw along the direction of travel."""
-    yaw = velocity_yaw(traj.timestamps, traj.positions_xyz, smooth_s)
+def _rate_limited(t: np.ndarray, target: np.ndarray, max_rate: float) -> np.ndarray:
+    """Follow the unwrapped ``target`` (n,) from its first value, turning at most ``max_rate`` rad/s."""
+    out = np.empty_like(target)
+    out[0] = target[0]
+    step = np.diff(t) * max_rate
+    for i in range(1, len(target)):  # a recursion: each step depends on the last output
+        out[i] = out[i - 1] + min(max(target[i] - out[i - 1], -step[i - 1]), step[i - 1])
+    return out
+
+
+def with_velocity_heading(traj: Trajectory, smooth_s: float = 0.5, max_rate_deg_s: float | None = 45.0) -> Trajectory:
+    """The same positions with level attitude and yaw along the direction of travel (see :func:`velocity_yaw`)."""
+    yaw = velocity_yaw(traj.timestamps, traj.positions_xyz, smooth_s, max_rate_deg_s=max_rate_deg_s)
     return Trajectory(traj.timestamps, level_poses(traj.positions_xyz, yaw))
 
 

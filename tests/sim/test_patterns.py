@@ -6,6 +6,8 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 import trimesh
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from geoexplore.errors import SimError
 from geoexplore.geometry import Cuboid, Trajectory
@@ -75,8 +77,24 @@ def test_resample_slerp_and_velocity_yaw():
     assert math.atan2(mid.poses_se3[0, 1, 0], mid.poses_se3[0, 0, 0]) == pytest.approx(math.pi / 4)
     tt = np.linspace(0, 10, 501)
     pos = np.column_stack([np.cos(tt), np.sin(tt), np.zeros_like(tt)])
-    yaw = velocity_yaw(tt, pos, smooth_s=0.0)
+    yaw = velocity_yaw(tt, pos, smooth_s=0.0, max_rate_deg_s=None)  # this circle turns at 57 deg/s
     np.testing.assert_allclose(np.unwrap(yaw)[5:-5], (tt + math.pi / 2)[5:-5], atol=1e-3)
+    slow = velocity_yaw(tt, pos, smooth_s=0.0, max_rate_deg_s=90.0)  # under the cap: unchanged
+    np.testing.assert_allclose(slow, yaw, atol=1e-12)
+
+
+@settings(max_examples=30, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), cap=st.floats(10.0, 120.0))
+def test_velocity_yaw_never_turns_faster_than_the_cap(seed, cap):
+    # a slow random walk (EuRoC V1_01-like wobble) turns its velocity direction at hundreds of deg/s
+    rng = np.random.default_rng(seed)
+    t = np.arange(400) / 20.0
+    pos = np.cumsum(rng.normal(0.0, 0.02, (400, 3)), axis=0)
+    for smooth in (0.0, 0.5):
+        yaw = velocity_yaw(t, pos, smooth_s=smooth, max_rate_deg_s=cap)
+        assert np.all(np.abs(np.diff(yaw)) / np.diff(t) <= math.radians(cap) * (1 + 1e-9))
+    with pytest.raises(SimError, match="max_rate_deg_s"):
+        velocity_yaw(t, pos, max_rate_deg_s=0.0)
 
 
 def _helix(n=600, radius=4.0):
