@@ -3,13 +3,17 @@
 An exploration is replayed on synthetic box worlds with depth-camera scans (the oracle mode's
 sensor): after every scan the frontier tracker is updated and the planner chooses a new goal
 from scratch (its current path is dropped, so every call is a full replan, the pessimistic
-case), then the drone is moved up to 1.5 m along the new path. Two worlds:
+case), then the drone is moved up to 1.5 m along the new path. Three rows of worlds:
 
 * room: 8 x 8 x 4 m at 0.1 m (320 k voxels of Ω), boxes inside;
-* testworld-sized: Ω = 60 x 60 x 15 m at 0.1 m (54 M voxels of Ω), houses on the ground.
+* testworld-sized: Ω = 60 x 60 x 15 m at 0.1 m (54 M voxels of Ω), houses on the ground, the
+  mapping layer's default frontier and viewpoint settings;
+* the same at 0.2 m (6.75 M voxels) with the exploration loop's large-world settings (what
+  ``geoexplore explore`` uses in testworld: 15 m scan range, 5 m frontier cells, viewpoints at
+  1.5-5 m with a 10 m gain range).
 
 FUEL reports 24 ms per replan (Zhou et al. 2021, C++); the target here is a median <= 50 ms.
-Run: ``python benchmarks/bench_replan.py [--steps N] [--quick]``.
+Run: ``python benchmarks/bench_replan.py [--steps N] [--quick] [--worlds room,tw01,tw02] [--resolution R]``.
 """
 
 import argparse
@@ -27,9 +31,10 @@ from _machine import cpu_model
 
 from geoexplore.geometry.cuboid import Cuboid  # noqa: E402
 from geoexplore.geometry.transforms import T_BODY_CAM  # noqa: E402
-from geoexplore.mapping.frontiers import FrontierTracker  # noqa: E402
+from geoexplore.mapping.frontiers import FrontierConfig, FrontierTracker, warmup  # noqa: E402
 from geoexplore.mapping.occupancy import OccupancyMap  # noqa: E402
 from geoexplore.mapping.synthetic import BoxRoom, depth_scan, random_room  # noqa: E402
+from geoexplore.mapping.viewpoints import ViewpointConfig  # noqa: E402
 from geoexplore.planning.policies import PolicyConfig, make_planner  # noqa: E402
 from geoexplore.planning.snapshot import PlannerSnapshot  # noqa: E402
 
@@ -63,10 +68,11 @@ def free_start(world: BoxRoom, p):
     return p
 
 
-def run(world: BoxRoom, omega: Cuboid, start, policy: str, steps: int, n_points: int, seed: int):
+def run(world: BoxRoom, omega: Cuboid, start, policy: str, steps: int, n_points: int, seed: int,
+        resolution: float = 0.1, scan_range: float = 10.0, frontier_config=None, viewpoint_config=None):
     rng = np.random.default_rng(seed)
-    m = OccupancyMap(0.1, omega)
-    ft = FrontierTracker()
+    m = OccupancyMap(resolution, omega)
+    ft = FrontierTracker(frontier_config, viewpoint_config)
     planner = make_planner(policy, PolicyConfig(seed=seed))
     p, yaw = np.asarray(start, float), 0.0
     rows = []
@@ -74,7 +80,7 @@ def run(world: BoxRoom, omega: Cuboid, start, policy: str, steps: int, n_points:
         T_wb = pose(p, yaw)
         T_wc = T_wb @ T_BODY_CAM
         pts = depth_scan(world, T_wc, n_points, rng)
-        m.insert_scan(pts, T_wc[:3, 3], max_range=10.0)
+        m.insert_scan(pts, T_wc[:3, 3], max_range=scan_range)
         t0 = time.perf_counter()
         ft.update(m)
         frontiers = ft.frontiers  # viewpoints of new clusters are computed on this access
@@ -98,10 +104,10 @@ def run(world: BoxRoom, omega: Cuboid, start, policy: str, steps: int, n_points:
     return np.array([r[:3] for r in rows]), [r[3] for r in rows], [r[4] for r in rows], m
 
 
-def summarise(name, policy, t, ok, methods):
+def summarise(name, res, policy, t, ok, methods):
     ms = 1000 * t
     n_rrt = sum(1 for x in methods if x == "rrt*")
-    return (f"| {name} | {policy} | {len(t)} | {np.mean(ok):.0%} | {n_rrt} | {np.median(ms[:, 0]):.1f} | "
+    return (f"| {name} | {res:g} m | {policy} | {len(t)} | {np.mean(ok):.0%} | {n_rrt} | {np.median(ms[:, 0]):.1f} | "
             f"{np.median(ms[:, 1]):.1f} | **{np.median(ms[:, 2]):.1f}** | {np.percentile(ms[:, 2], 90):.1f} | "
             f"{ms[:, 2].max():.1f} | {np.median(ms[:, 2]) / 24.0:.2f} |")
 
@@ -148,6 +154,13 @@ def main():
     ap.add_argument("--steps", type=int, default=40)
     ap.add_argument("--points", type=int, default=3000, help="depth points per scan")
     ap.add_argument("--quick", action="store_true", help="10 steps per run")
+    ap.add_argument("--worlds", default="room,tw01,tw02",
+                    help="comma-separated rows: room (0.1 m), tw01 (testworld at 0.1 m), tw02 (testworld at 0.2 m, "
+                         "the exploration loop's large-world settings)")
+    ap.add_argument("--policies", default="gain,nearest")
+    ap.add_argument("--resolution", type=float, default=None,
+                    help="override every row's voxel size, metres")
+    ap.add_argument("--no-queries", action="store_true", help="skip the collision query table")
     args = ap.parse_args()
     steps = 10 if args.quick else args.steps
     rng = np.random.default_rng(7)
@@ -160,14 +173,22 @@ def main():
     tw_start = next(s for s in (free_start(tw, (x, 0.0, 2.0)) for x in np.linspace(-20, 20, 41)) if s is not None)
 
     # warm-up: numba caches and OMPL import, not part of any figure
+    warmup()
     run(room, room_omega, room_start, "gain", 3, 500, 1)
 
+    # the exploration loop's settings for a large Ω (ExploreConfig.large_world, explore/loop.py)
+    large = dict(scan_range=15.0, frontier_config=FrontierConfig(max_cluster_extent=5.0),
+                 viewpoint_config=ViewpointConfig(radii=(1.5, 3.0, 5.0), heights=(0.0, -1.0, 1.0), max_range=10.0))
+    rows = {"room": ("room 8x8x4 m", room, room_omega, room_start, 0.1, {}),
+            "tw01": ("testworld 60x60x15 m", tw, tw_omega, tw_start, 0.1, {}),
+            "tw02": ("testworld 60x60x15 m, loop settings", tw, tw_omega, tw_start, 0.2, large)}
     lines = []
-    for name, world, omega, start in (("room 8x8x4 m", room, room_omega, room_start),
-                                      ("testworld 60x60x15 m", tw, tw_omega, tw_start)):
-        for policy in ("gain", "nearest"):
-            t, ok, methods, m = run(world, omega, start, policy, steps, args.points, seed=1)
-            lines.append(summarise(name, policy, t, ok, methods))
+    for key in args.worlds.split(","):
+        name, world, omega, start, res, kw = rows[key]
+        res = args.resolution or res
+        for policy in args.policies.split(","):
+            t, ok, methods, m = run(world, omega, start, policy, steps, args.points, seed=1, resolution=res, **kw)
+            lines.append(summarise(name, res, policy, t, ok, methods))
             print(f"  {name} {policy}: map {m.count_occupied()} occupied / {m.count_free()} free voxels",
                   file=sys.stderr)
 
@@ -175,13 +196,15 @@ def main():
     print(f"Machine: {cpu_model()}, {os.cpu_count()} logical CPUs, Python {platform.python_version()}; "
           f"load average {load} at the end (shared with other jobs while measured: figures are pessimistic)\n")
     print(f"Per scan: frontier update, then a full replan (goal selection + RRT* + simplification); "
-          f"{args.points} depth points per scan, 0.1 m voxels. FUEL (C++): 24 ms per replan.\n")
-    print("| world | policy | replans | found a path | RRT* runs* | frontier update ms (median) | "
+          f"{args.points} depth points per scan. FUEL (C++): 24 ms per replan.\n")
+    print("| world | voxel | policy | replans | found a path | RRT* runs* | frontier update ms (median) | "
           "goal + RRT* ms (median) | **replan ms (median)** | p90 ms | max ms | median / FUEL's 24 ms |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for line in lines:
         print(line)
     print("\n*RRT* runs: replans whose chosen path needed RRT* (the others were straight segments).")
+    if args.no_queries:
+        return
     print("\nCollision queries on the room map (µs per call):\n")
     print("| query | µs |\n|---|---|")
     for name, us in bench_queries(room, room_omega, room_start):

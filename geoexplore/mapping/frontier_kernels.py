@@ -1,8 +1,15 @@
-"""numba kernels for :mod:`geoexplore.mapping.frontiers`.
+"""numba kernels for :mod:`geoexplore.mapping.frontiers` and :mod:`geoexplore.mapping.viewpoints`.
 
-The frontier set is an open-addressing hash map from a voxel's linear domain key
-``lin = rx + nx (ry + ny rz)`` (``r = k - kmin``) to its component label
-(linear probing, ``EMPTY`` = -1, ``TOMB`` = -2 for deleted entries).
+The frontier set is a block-sparse label grid over the domain: a dense block
+index ``bidx`` (one int32 per 4 x 4 x 4 voxel block of the domain, -1 = no
+frontier voxel in the block) into label blocks ``lab`` (b, 64) int32, where
+``NONE`` (-2) marks a voxel that is not a frontier, -1 a frontier voxel not yet
+labelled and a value >= 0 its component label. A lookup is two array reads
+(no hashing, neighbours mostly share a block); blocks whose last frontier voxel
+goes are recycled through the free stack ``fstack``. ``meta`` is
+``[n_frontier_voxels, blocks ever used, free blocks on the stack]``.
+Voxels are named by their linear domain key ``lin = rx + nx (ry + ny rz)``
+(``r = k - kmin``).
 """
 
 import numpy as np
@@ -10,74 +17,89 @@ from numba import njit
 
 from geoexplore.mapping.raycast import UNKNOWN, table_lookup
 
-EMPTY = -1
-TOMB = -2
+NONE = np.int32(-2)
+BLOCK_SHIFT = 2  # 4 voxels per block side: frontier voxels lie on surfaces, small blocks waste less
+BLOCK_VOXELS = 64
+
+
+def grid_shape(kmin, kmax) -> tuple:
+    """(nbx, nby, nbz) label blocks covering the domain keys ``kmin..kmax``."""
+    n = np.asarray(kmax, np.int64) - np.asarray(kmin, np.int64) + 1
+    return tuple(int(v) for v in (n + (1 << BLOCK_SHIFT) - 1) >> BLOCK_SHIFT)
 
 
 @njit(cache=True, inline="always")
-def _h(key, mask):
-    h = np.uint64(key)
-    h ^= h >> np.uint64(33)
-    h *= np.uint64(0xC4CEB9FE1A85EC53)
-    h ^= h >> np.uint64(33)
-    return np.int64(h & np.uint64(mask))
+def _glab(x, y, z, nbx, nby, bidx, lab):
+    """Label at relative key (x, y, z) inside the domain (``NONE`` if not a frontier voxel)."""
+    b = bidx[(x >> 2) + nbx * ((y >> 2) + nby * (z >> 2))]
+    if b < 0:
+        return NONE
+    return lab[b, (x & 3) + 4 * (y & 3) + 16 * (z & 3)]
 
 
 @njit(cache=True, inline="always")
-def hs_find(hk, key):
-    """Slot of ``key`` or -1."""
-    mask = hk.shape[0] - 1
-    i = _h(key, mask)
-    while True:
-        k = hk[i]
-        if k == key:
-            return i
-        if k == EMPTY:
-            return -1
-        i = (i + 1) & mask
+def _gadd(x, y, z, nbx, nby, bidx, lab, bcount, fstack, meta):
+    """Mark (x, y, z) a frontier voxel with label -1; the caller made sure a free block exists."""
+    bk = (x >> 2) + nbx * ((y >> 2) + nby * (z >> 2))
+    b = bidx[bk]
+    if b < 0:
+        if meta[2] > 0:
+            meta[2] -= 1
+            b = fstack[meta[2]]
+        else:
+            b = meta[1]
+            meta[1] += 1
+        bidx[bk] = b
+    lab[b, (x & 3) + 4 * (y & 3) + 16 * (z & 3)] = -1
+    bcount[b] += 1
+    meta[0] += 1
 
 
 @njit(cache=True, inline="always")
-def hs_insert(hk, hv, key, value, counts):
-    """Insert or overwrite; ``counts`` = [n_live, n_tomb] updated."""
-    mask = hk.shape[0] - 1
-    i = _h(key, mask)
-    first_tomb = -1
-    while True:
-        k = hk[i]
-        if k == key:
-            hv[i] = value
-            return
-        if k == TOMB and first_tomb < 0:
-            first_tomb = i
-        if k == EMPTY:
-            if first_tomb >= 0:
-                i = first_tomb
-                counts[1] -= 1
-            hk[i] = key
-            hv[i] = value
-            counts[0] += 1
-            return
-        i = (i + 1) & mask
+def _gdel(x, y, z, nbx, nby, bidx, lab, bcount, fstack, meta):
+    """Unmark the frontier voxel (x, y, z); an emptied block goes back to the free stack."""
+    bk = (x >> 2) + nbx * ((y >> 2) + nby * (z >> 2))
+    b = bidx[bk]
+    lab[b, (x & 3) + 4 * (y & 3) + 16 * (z & 3)] = NONE
+    bcount[b] -= 1
+    meta[0] -= 1
+    if bcount[b] == 0:
+        bidx[bk] = -1
+        fstack[meta[2]] = b
+        meta[2] += 1
 
 
 @njit(cache=True)
-def hs_insert_many(hk, hv, keys, counts):
-    """Insert ``keys`` with label -1."""
-    for i in range(keys.shape[0]):
-        hs_insert(hk, hv, keys[i], -1, counts)
+def grid_insert(lins, kmin, kmax, bidx, lab, bcount, fstack, meta):
+    """Mark the voxels ``lins`` (linear keys, not yet in the grid) frontier voxels with label -1.
+
+    The caller provides enough free blocks (one per distinct block of ``lins`` at most).
+    """
+    nx = kmax[0] - kmin[0] + 1
+    ny = kmax[1] - kmin[1] + 1
+    nbx = (nx + 3) >> 2
+    nby = (ny + 3) >> 2
+    for i in range(lins.shape[0]):
+        q = lins[i]
+        x = q % nx
+        y = (q // nx) % ny
+        z = q // (nx * ny)
+        if _glab(x, y, z, nbx, nby, bidx, lab) == NONE:
+            _gadd(x, y, z, nbx, nby, bidx, lab, bcount, fstack, meta)
 
 
 @njit(cache=True)
-def hs_rebuild(hk, hv, nk, nv):
-    """Copy the live entries of (hk, hv) into the empty table (nk, nv); returns the live count."""
-    counts = np.zeros(2, np.int64)
-    for i in range(hk.shape[0]):
-        if hk[i] >= 0:
-            hs_insert(nk, nv, hk[i], hv[i], counts)
-    return counts[0]
-
-
+def grid_labels(lins, kmin, kmax, bidx, lab):
+    """(n,) int64 labels of the voxels ``lins`` (``NONE`` = not a frontier voxel)."""
+    nx = kmax[0] - kmin[0] + 1
+    ny = kmax[1] - kmin[1] + 1
+    nbx = (nx + 3) >> 2
+    nby = (ny + 3) >> 2
+    out = np.empty(lins.shape[0], np.int64)
+    for i in range(lins.shape[0]):
+        q = lins[i]
+        out[i] = _glab(q % nx, (q // nx) % ny, q // (nx * ny), nbx, nby, bidx, lab)
+    return out
 @njit(cache=True, inline="always")
 def _value(x, y, z, kmin, kmax, nb, tkeys, tvals, blocks, cache):
     # cache = [packed block key, block index] of the last lookup: neighbours mostly share a block
@@ -97,26 +119,6 @@ def _value(x, y, z, kmin, kmax, nb, tkeys, tvals, blocks, cache):
         return UNKNOWN
     return blocks[blk, (rx & 7) + 8 * (ry & 7) + 64 * (rz & 7)]
 
-
-@njit(cache=True, inline="always")
-def _set_status(lin, is_front, hk, hv, counts, added, removed, rlab, nn):
-    """Make the table agree with ``is_front`` for ``lin``; nn = [n_added, n_removed]."""
-    slot = hs_find(hk, lin)
-    if is_front and slot < 0:
-        hs_insert(hk, hv, lin, -1, counts)
-        added[nn[0]] = lin
-        nn[0] += 1
-    elif (not is_front) and slot >= 0:
-        lab = hv[slot]
-        hk[slot] = TOMB
-        counts[0] -= 1
-        counts[1] += 1
-        if lab >= 0:
-            removed[nn[1]] = lin
-            rlab[nn[1]] = lab
-            nn[1] += 1
-
-
 @njit(cache=True)
 def frontier_test(keys, kmin, kmax, nb, tkeys, tvals, blocks):
     """(n,) bool frontier status of global keys (n, 3).
@@ -132,6 +134,8 @@ def frontier_test(keys, kmin, kmax, nb, tkeys, tvals, blocks):
     mask = tkeys.shape[0] - 1
     cached = np.int64(-2)
     blk = np.int64(-1)
+    own_key = np.int64(-2)
+    own_blk = np.int64(-1)
     for i in range(n):
         x0 = keys[i, 0]
         y0 = keys[i, 1]
@@ -160,7 +164,12 @@ def frontier_test(keys, kmin, kmax, nb, tkeys, tvals, blocks):
             ry = y - k1
             rz = z - k2
             bkey = (rx >> 3) + nbx * ((ry >> 3) + nby * (rz >> 3))
-            if bkey != cached:
+            # two cached blocks: the voxel's own (7 of 8 neighbours share it) and the last other one
+            if bkey == own_key:
+                b = own_blk
+            elif bkey == cached:
+                b = blk
+            else:
                 cached = bkey
                 h = np.uint64(bkey)
                 h ^= h >> np.uint64(33)
@@ -176,8 +185,11 @@ def frontier_test(keys, kmin, kmax, nb, tkeys, tvals, blocks):
                     if kk == -1:
                         break
                     slot = (slot + 1) & mask
-            v = UNKNOWN if blk < 0 else blocks[blk, (rx & 7) + 8 * (ry & 7) + 64 * (rz & 7)]
+                b = blk
+            v = UNKNOWN if b < 0 else blocks[b, (rx & 7) + 8 * (ry & 7) + 64 * (rz & 7)]
             if j == 0:
+                own_key = bkey
+                own_blk = b
                 if v == UNKNOWN or v > 0:
                     break  # not free: not a frontier
             elif v == UNKNOWN:
@@ -186,64 +198,65 @@ def frontier_test(keys, kmin, kmax, nb, tkeys, tvals, blocks):
     return out
 
 
+
 @njit(cache=True)
-def frontier_delta(changed, first, kmin, kmax, nb, tkeys, tvals, blocks, hk, hv, counts):
-    """Update the frontier hash map after the voxels ``changed[first:]`` changed state.
+def frontier_delta(changed, first, kmin, kmax, nb, tkeys, tvals, blocks, bidx, lab, bcount, fstack, meta):
+    """Update the label grid after the voxels ``changed[first:]`` (global keys (n, 3)) changed state.
 
     A changed voxel is re-tested. Its 6-neighbours can only *lose* frontier status
     (a known voxel never becomes unknown again, so they can only lose an unknown
-    neighbour), so only those currently in the table are re-tested.
+    neighbour), so only those currently in the grid are re-tested.
     New frontier voxels get label -1. Returns ``(added_lin, removed_lin,
-    removed_labels, n_tested, next)``; ``next < len(changed)`` means the table is
-    half full: grow it and call again from ``next`` (re-testing is idempotent).
+    removed_labels, n_tested, next)``; ``next < len(changed)`` means the label
+    blocks ran out: grow them and call again from ``next`` (re-testing is idempotent).
     """
     n = changed.shape[0]
     m = n - first
     added = np.empty(m, np.int64)
     removed = np.empty(7 * m, np.int64)
     rlab = np.empty(7 * m, np.int64)
-    nn = np.zeros(2, np.int64)
+    na = 0
+    nr = 0
     k0, k1, k2 = kmin[0], kmin[1], kmin[2]
     K0, K1, K2 = kmax[0], kmax[1], kmax[2]
     nx = K0 - k0 + 1
     ny = K1 - k1 + 1
-    half = hk.shape[0] // 2
-    hmask = hk.shape[0] - 1
+    nbx = (nx + 3) >> 2
+    nby = (ny + 3) >> 2
+    cap = lab.shape[0]
     own = frontier_test(changed[first:], kmin, kmax, nb, tkeys, tvals, blocks)
-    # neighbours currently in the table, re-tested in one batch below
+    # neighbours currently in the grid, re-tested in one batch below
     cand = np.empty((6 * m, 3), np.int64)
     nc = 0
     stop = n
     for i in range(first, n):
-        if counts[0] + counts[1] + 1 > half:
-            stop = i  # the caller grows the table and resumes here
+        if cap - meta[1] + meta[2] < 1:
+            stop = i  # the caller grows the label blocks and resumes here
             break
         x0 = changed[i, 0]
         y0 = changed[i, 1]
         z0 = changed[i, 2]
         if x0 < k0 or x0 > K0 or y0 < k1 or y0 > K1 or z0 < k2 or z0 > K2:
             continue
-        q = (x0 - k0) + nx * ((y0 - k1) + ny * (z0 - k2))
-        hh = np.uint64(q)
-        hh ^= hh >> np.uint64(33)
-        hh *= np.uint64(0xC4CEB9FE1A85EC53)
-        hh ^= hh >> np.uint64(33)
-        pos = np.int64(hh & np.uint64(hmask))
-        present = False
-        while True:
-            kk = hk[pos]
-            if kk == q:
-                present = True
-                break
-            if kk == EMPTY:
-                break
-            pos = (pos + 1) & hmask
-        if present != own[i - first]:  # the common case (no change) stays free of helper calls
-            _set_status(q, own[i - first], hk, hv, counts, added, removed, rlab, nn)
+        rx = x0 - k0
+        ry = y0 - k1
+        rz = z0 - k2
+        cur = _glab(rx, ry, rz, nbx, nby, bidx, lab)
+        if own[i - first]:
+            if cur == NONE:
+                _gadd(rx, ry, rz, nbx, nby, bidx, lab, bcount, fstack, meta)
+                added[na] = rx + nx * (ry + ny * rz)
+                na += 1
+        elif cur != NONE:
+            _gdel(rx, ry, rz, nbx, nby, bidx, lab, bcount, fstack, meta)
+            if cur >= 0:
+                removed[nr] = rx + nx * (ry + ny * rz)
+                rlab[nr] = cur
+                nr += 1
         for j in range(6):
-            x = x0
-            y = y0
-            z = z0
+            x = rx
+            y = ry
+            z = rz
             if j == 0:
                 x += 1
             elif j == 1:
@@ -256,46 +269,42 @@ def frontier_delta(changed, first, kmin, kmax, nb, tkeys, tvals, blocks, hk, hv,
                 z += 1
             else:
                 z -= 1
-            if x < k0 or x > K0 or y < k1 or y > K1 or z < k2 or z > K2:
+            if x < 0 or x > K0 - k0 or y < 0 or y > K1 - k1 or z < 0 or z > K2 - k2:
                 continue
-            # hs_find written out (helper calls taking arrays cost a refcount round trip)
-            q = (x - k0) + nx * ((y - k1) + ny * (z - k2))
-            hh = np.uint64(q)
-            hh ^= hh >> np.uint64(33)
-            hh *= np.uint64(0xC4CEB9FE1A85EC53)
-            hh ^= hh >> np.uint64(33)
-            pos = np.int64(hh & np.uint64(hmask))
-            present = False
-            while True:
-                kk = hk[pos]
-                if kk == q:
-                    present = True
-                    break
-                if kk == EMPTY:
-                    break
-                pos = (pos + 1) & hmask
-            if present:
-                cand[nc, 0] = x
-                cand[nc, 1] = y
-                cand[nc, 2] = z
+            if _glab(x, y, z, nbx, nby, bidx, lab) != NONE:
+                cand[nc, 0] = x + k0
+                cand[nc, 1] = y + k1
+                cand[nc, 2] = z + k2
                 nc += 1
     still = frontier_test(cand[:nc], kmin, kmax, nb, tkeys, tvals, blocks)
     for c in range(nc):
-        if not still[c]:
-            _set_status((cand[c, 0] - k0) + nx * ((cand[c, 1] - k1) + ny * (cand[c, 2] - k2)), False, hk, hv,
-                        counts, added, removed, rlab, nn)
-    return added[:nn[0]], removed[:nn[1]], rlab[:nn[1]], (stop - first) + nc, stop
+        if still[c]:
+            continue
+        x = cand[c, 0] - k0
+        y = cand[c, 1] - k1
+        z = cand[c, 2] - k2
+        cur = _glab(x, y, z, nbx, nby, bidx, lab)
+        if cur == NONE:
+            continue  # listed twice
+        _gdel(x, y, z, nbx, nby, bidx, lab, bcount, fstack, meta)
+        if cur >= 0:
+            removed[nr] = x + nx * (y + ny * z)
+            rlab[nr] = cur
+            nr += 1
+    return added[:na], removed[:nr], rlab[:nr], (stop - first) + nc, stop
 
 
 @njit(cache=True)
-def neighbour_labels(lins, kmin, kmax, hk, hv, cs):
-    """Labels (≥ 0, with repeats) of frontier voxels 26-adjacent to the voxels ``lins`` in the same cell.
+def neighbour_labels(lins, kmin, kmax, bidx, lab, cs):
+    """Labels (>= 0, with repeats) of frontier voxels 26-adjacent to the voxels ``lins`` in the same cell.
 
     Cells are ``cs`` voxels wide on each axis (clusters never cross a cell boundary).
     """
     nx = kmax[0] - kmin[0] + 1
     ny = kmax[1] - kmin[1] + 1
     nz = kmax[2] - kmin[2] + 1
+    nbx = (nx + 3) >> 2
+    nby = (ny + 3) >> 2
     out = np.empty(26 * lins.shape[0], np.int64)
     m = 0
     for i in range(lins.shape[0]):
@@ -303,113 +312,94 @@ def neighbour_labels(lins, kmin, kmax, hk, hv, cs):
         x = lin % nx
         y = (lin // nx) % ny
         z = lin // (nx * ny)
-        cx = x // cs
-        cy = y // cs
-        cz = z // cs
-        for dz in range(-1, 2):
-            zz = z + dz
-            if zz < 0 or zz >= nz or zz // cs != cz:
-                continue
-            for dy in range(-1, 2):
-                yy = y + dy
-                if yy < 0 or yy >= ny or yy // cs != cy:
-                    continue
-                for dx in range(-1, 2):
-                    xx = x + dx
-                    if xx < 0 or xx >= nx or xx // cs != cx or (dx == 0 and dy == 0 and dz == 0):
+        x_lo = (x // cs) * cs
+        y_lo = (y // cs) * cs
+        z_lo = (z // cs) * cs
+        x_hi = min(x_lo + cs, nx) - 1
+        y_hi = min(y_lo + cs, ny) - 1
+        z_hi = min(z_lo + cs, nz) - 1
+        for zz in range(max(z - 1, z_lo), min(z + 1, z_hi) + 1):
+            for yy in range(max(y - 1, y_lo), min(y + 1, y_hi) + 1):
+                for xx in range(max(x - 1, x_lo), min(x + 1, x_hi) + 1):
+                    if xx == x and yy == y and zz == z:
                         continue
-                    q = xx + nx * (yy + ny * zz)
-                    s2 = -1
-                    hmask = hk.shape[0] - 1
-                    hh = np.uint64(q)
-                    hh ^= hh >> np.uint64(33)
-                    hh *= np.uint64(0xC4CEB9FE1A85EC53)
-                    hh ^= hh >> np.uint64(33)
-                    pos = np.int64(hh & np.uint64(hmask))
-                    while True:
-                        kk = hk[pos]
-                        if kk == q:
-                            s2 = pos
-                            break
-                        if kk == EMPTY:
-                            break
-                        pos = (pos + 1) & hmask
-                    if s2 >= 0 and hv[s2] >= 0:
-                        out[m] = hv[s2]
+                    v = _glab(xx, yy, zz, nbx, nby, bidx, lab)
+                    if v >= 0:
+                        out[m] = v
                         m += 1
     return out[:m]
 
 
 @njit(cache=True)
-def relabel_components(seeds, kmin, kmax, hk, hv, first_label, capacity, cs):
-    """BFS over the frontier hash map from ``seeds`` (linear keys), 26-connectivity within cells of ``cs`` voxels.
+def relabel_components(seeds, kmin, kmax, bidx, lab, first_label, capacity, cs):
+    """BFS over the label grid from ``seeds`` (linear keys), 26-connectivity within cells of ``cs`` voxels.
 
     Every reached voxel gets a new label ``first_label + c``. Returns
     ``(lins, offsets, old_labels)``: the reached keys grouped by component
     (``lins[offsets[c]:offsets[c + 1]]``) and the old labels met (with repeats).
+    Seeds that are not frontier voxels or were reached already are skipped.
     """
     nx = kmax[0] - kmin[0] + 1
     ny = kmax[1] - kmin[1] + 1
     nz = kmax[2] - kmin[2] + 1
+    nbx = (nx + 3) >> 2
+    nby = (ny + 3) >> 2
     lins = np.empty(capacity, np.int64)
+    # the queue keeps the coordinates too: no divisions in the inner loop
+    qx = np.empty(capacity, np.int64)
+    qy = np.empty(capacity, np.int64)
+    qz = np.empty(capacity, np.int64)
     olds = np.empty(capacity, np.int64)
     offsets = np.empty(capacity + 1, np.int64)
     n = 0
     nc = 0
     offsets[0] = 0
     for si in range(seeds.shape[0]):
-        slot = hs_find(hk, seeds[si])
-        if slot < 0 or hv[slot] >= first_label:
+        seed = seeds[si]
+        sx = seed % nx
+        sy = (seed // nx) % ny
+        sz = seed // (nx * ny)
+        old = _glab(sx, sy, sz, nbx, nby, bidx, lab)
+        if old == NONE or old >= first_label:
             continue
         label = first_label + nc
-        seed = seeds[si]
-        cx = (seed % nx) // cs
-        cy = ((seed // nx) % ny) // cs
-        cz = (seed // (nx * ny)) // cs
-        olds[n] = hv[slot]
-        hv[slot] = label
-        lins[n] = seeds[si]
+        # the seed's cell, clipped to the domain: the BFS never leaves it
+        x_lo = (sx // cs) * cs
+        y_lo = (sy // cs) * cs
+        z_lo = (sz // cs) * cs
+        x_hi = min(x_lo + cs, nx) - 1
+        y_hi = min(y_lo + cs, ny) - 1
+        z_hi = min(z_lo + cs, nz) - 1
+        olds[n] = old
+        lab[bidx[(sx >> 2) + nbx * ((sy >> 2) + nby * (sz >> 2))], (sx & 3) + 4 * (sy & 3) + 16 * (sz & 3)] = label
+        lins[n] = seed
+        qx[n] = sx
+        qy[n] = sy
+        qz[n] = sz
         head = n
         n += 1
         while head < n:
-            lin = lins[head]
+            x = qx[head]
+            y = qy[head]
+            z = qz[head]
             head += 1
-            x = lin % nx
-            y = (lin // nx) % ny
-            z = lin // (nx * ny)
-            for dz in range(-1, 2):
-                zz = z + dz
-                if zz < 0 or zz >= nz or zz // cs != cz:
-                    continue
-                for dy in range(-1, 2):
-                    yy = y + dy
-                    if yy < 0 or yy >= ny or yy // cs != cy:
-                        continue
-                    for dx in range(-1, 2):
-                        xx = x + dx
-                        if xx < 0 or xx >= nx or xx // cs != cx:
+            for zz in range(max(z - 1, z_lo), min(z + 1, z_hi) + 1):
+                for yy in range(max(y - 1, y_lo), min(y + 1, y_hi) + 1):
+                    row = nbx * ((yy >> 2) + nby * (zz >> 2))
+                    sub = 4 * (yy & 3) + 16 * (zz & 3)
+                    for xx in range(max(x - 1, x_lo), min(x + 1, x_hi) + 1):
+                        b = bidx[(xx >> 2) + row]
+                        if b < 0:
                             continue
-                        q = xx + nx * (yy + ny * zz)
-                        # hs_find, written out: helper calls with arrays cost a refcount round trip
-                        s2 = -1
-                        hmask = hk.shape[0] - 1
-                        hh = np.uint64(q)
-                        hh ^= hh >> np.uint64(33)
-                        hh *= np.uint64(0xC4CEB9FE1A85EC53)
-                        hh ^= hh >> np.uint64(33)
-                        pos = np.int64(hh & np.uint64(hmask))
-                        while True:
-                            kk = hk[pos]
-                            if kk == q:
-                                s2 = pos
-                                break
-                            if kk == EMPTY:
-                                break
-                            pos = (pos + 1) & hmask
-                        if s2 >= 0 and hv[s2] < first_label:
-                            olds[n] = hv[s2]
-                            hv[s2] = label
-                            lins[n] = q
+                        o = (xx & 3) + sub
+                        v = lab[b, o]
+                        if v != NONE and v < first_label:
+                            olds[n] = v
+                            lab[b, o] = label
+                            lins[n] = xx + nx * (yy + ny * zz)
+                            qx[n] = xx
+                            qy[n] = yy
+                            qz[n] = zz
                             n += 1
         nc += 1
         offsets[nc] = n
@@ -447,3 +437,396 @@ def unknown_neighbours(keys, kmin, kmax, nb, tkeys, tvals, blocks):
                 out[m] = (x - kmin[0]) + nx * ((y - kmin[1]) + ny * (z - kmin[2]))
                 m += 1
     return out[:m]
+
+
+@njit(cache=True)
+def cluster_targets(keys, offsets, max_targets, kmin, kmax, nb, tkeys, tvals, blocks):
+    """Gain targets of several clusters at once: their unknown 6-neighbours inside the domain.
+
+    ``keys[offsets[c]:offsets[c + 1]]`` (global keys (n, 3)) are cluster c's voxels.
+    Per cluster the distinct unknown neighbours are sorted by linear key and, when
+    there are more than ``max_targets``, ``max_targets`` of them are picked evenly
+    spread (``np.linspace(0, u - 1, max_targets).round()``). Returns ``(keys (t, 3),
+    t_off (c + 1,))``: cluster c's targets are ``keys[t_off[c]:t_off[c + 1]]``.
+    """
+    nx = kmax[0] - kmin[0] + 1
+    ny = kmax[1] - kmin[1] + 1
+    nclu = offsets.shape[0] - 1
+    t_off = np.zeros(nclu + 1, np.int64)
+    biggest = 0
+    for c in range(nclu):
+        biggest = max(biggest, offsets[c + 1] - offsets[c])
+    # one stream of unknown neighbours per direction: sorted when the voxels are (Frontier.keys are)
+    buf = np.empty((6, biggest), np.int64)
+    ns = np.zeros(6, np.int64)
+    heads = np.zeros(6, np.int64)
+    u = np.empty(6 * biggest, np.int64)
+    out = np.empty((nclu * max_targets, 3), np.int64)
+    m = 0
+    cache = np.array([-2, -1], np.int64)
+    for c in range(nclu):
+        ns[:] = 0
+        in_order = True
+        prev = np.int64(-1)
+        for i in range(offsets[c], offsets[c + 1]):
+            x0 = keys[i, 0]
+            y0 = keys[i, 1]
+            z0 = keys[i, 2]
+            lin0 = (x0 - kmin[0]) + nx * ((y0 - kmin[1]) + ny * (z0 - kmin[2]))
+            if lin0 <= prev:
+                in_order = False
+            prev = lin0
+            # the voxel's own block serves every neighbour inside it (most of them)
+            own = -1
+            if not (x0 < kmin[0] or x0 > kmax[0] or y0 < kmin[1] or y0 > kmax[1] or z0 < kmin[2] or z0 > kmax[2]):
+                own = table_lookup(tkeys, tvals, ((x0 - kmin[0]) >> 3)
+                                   + nb[0] * (((y0 - kmin[1]) >> 3) + nb[1] * ((z0 - kmin[2]) >> 3)))
+            for j in range(6):
+                x = x0
+                y = y0
+                z = z0
+                if j == 0:
+                    x += 1
+                elif j == 1:
+                    x -= 1
+                elif j == 2:
+                    y += 1
+                elif j == 3:
+                    y -= 1
+                elif j == 4:
+                    z += 1
+                else:
+                    z -= 1
+                if x < kmin[0] or x > kmax[0] or y < kmin[1] or y > kmax[1] or z < kmin[2] or z > kmax[2]:
+                    continue
+                rx = x - kmin[0]
+                ry = y - kmin[1]
+                rz = z - kmin[2]
+                if own >= 0 and (rx >> 3) == ((x0 - kmin[0]) >> 3) and (ry >> 3) == ((y0 - kmin[1]) >> 3) \
+                        and (rz >> 3) == ((z0 - kmin[2]) >> 3):
+                    v = blocks[own, (rx & 7) + 8 * (ry & 7) + 64 * (rz & 7)]
+                else:
+                    v = _value(x, y, z, kmin, kmax, nb, tkeys, tvals, blocks, cache)
+                if v == UNKNOWN:
+                    buf[j, ns[j]] = rx + nx * (ry + ny * rz)
+                    ns[j] += 1
+        nu = 0
+        if in_order:
+            # six-way merge of sorted streams, dropping repeats: sorted distinct keys without a sort
+            heads[:] = 0
+            while True:
+                bj = -1
+                best = np.int64(0)
+                for j in range(6):
+                    if heads[j] < ns[j] and (bj < 0 or buf[j, heads[j]] < best):
+                        best = buf[j, heads[j]]
+                        bj = j
+                if bj < 0:
+                    break
+                heads[bj] += 1
+                if nu == 0 or best != u[nu - 1]:
+                    u[nu] = best
+                    nu += 1
+        else:
+            nb_ = 0
+            for j in range(6):
+                for i in range(ns[j]):
+                    u[nb_] = buf[j, i]
+                    nb_ += 1
+            srt = np.sort(u[:nb_])
+            for i in range(nb_):
+                if i == 0 or srt[i] != srt[i - 1]:
+                    u[nu] = srt[i]
+                    nu += 1
+        if nu <= max_targets:
+            cnt = nu
+        else:
+            cnt = max_targets
+        step = (nu - 1) / (max_targets - 1) if max_targets > 1 else 0.0
+        for t in range(cnt):
+            if nu <= max_targets:
+                q = u[t]
+            else:
+                q = u[min(np.int64(np.round(t * step)), nu - 1)]
+            out[m, 0] = q % nx + kmin[0]
+            out[m, 1] = (q // nx) % ny + kmin[1]
+            out[m, 2] = q // (nx * ny) + kmin[2]
+            m += 1
+        t_off[c + 1] = m
+    return out[:m], t_off
+
+
+@njit(cache=True)
+def frustum_counts(cand, yaw, t_lo, t_hi, targets, R_bc, t_bc, intr, max_range):
+    """(c,) int64 upper bound of :func:`~geoexplore.mapping.raycast.view_gains`: the targets in the frustum.
+
+    The same range and projection tests as ``view_gains``, without the line of
+    sight, and a hair more permissive (so rounding can never make it smaller).
+    """
+    nc = cand.shape[0]
+    out = np.zeros(nc, np.int64)
+    fx, fy, cx, cy, w, h = intr[0], intr[1], intr[2], intr[3], intr[4], intr[5]
+    r2max = max_range * max_range * (1.0 + 1e-9) + 1e-12
+    rwc = np.empty((3, 3))
+    for i in range(nc):
+        c = np.cos(yaw[i])
+        s = np.sin(yaw[i])
+        for a in range(3):
+            rwc[0, a] = c * R_bc[0, a] - s * R_bc[1, a]
+            rwc[1, a] = s * R_bc[0, a] + c * R_bc[1, a]
+            rwc[2, a] = R_bc[2, a]
+        ox = cand[i, 0] + c * t_bc[0] - s * t_bc[1]
+        oy = cand[i, 1] + s * t_bc[0] + c * t_bc[1]
+        oz = cand[i, 2] + t_bc[2]
+        g = 0
+        for j in range(t_lo[i], t_hi[i]):
+            rx = targets[j, 0] - ox
+            ry = targets[j, 1] - oy
+            rz = targets[j, 2] - oz
+            if rx * rx + ry * ry + rz * rz > r2max:
+                continue
+            pcx = rwc[0, 0] * rx + rwc[1, 0] * ry + rwc[2, 0] * rz
+            pcy = rwc[0, 1] * rx + rwc[1, 1] * ry + rwc[2, 1] * rz
+            pcz = rwc[0, 2] * rx + rwc[1, 2] * ry + rwc[2, 2] * rz
+            if pcz <= 0.0:
+                continue
+            u = fx * pcx / pcz + cx
+            v = fy * pcy / pcz + cy
+            if u < -0.5 - 1e-6 or u > w - 0.5 + 1e-6 or v < -0.5 - 1e-6 or v > h - 0.5 + 1e-6:
+                continue
+            g += 1
+        out[i] = g
+    return out
+
+
+@njit(cache=True, inline="always")
+def _is_clear(px, py, pz, offsets, lower_bounds, res, inv_res, kmin, kmax, nb, tkeys, tvals, blocks,
+              unknown_is_obstacle, clearance):
+    """``distance_kernel(point) >= clearance``, stopping at the first obstacle voxel closer than ``clearance``."""
+    nbx = nb[0]
+    nby = nb[1]
+    half = 0.5 * res
+    qx = np.int64(np.floor(np.float64(np.float32(px)) * inv_res))
+    qy = np.int64(np.floor(np.float64(np.float32(py)) * inv_res))
+    qz = np.int64(np.floor(np.float64(np.float32(pz)) * inv_res))
+    cached = np.int64(-2)
+    blk = np.int64(-1)
+    for j in range(offsets.shape[0]):
+        if lower_bounds[j] >= clearance:
+            break
+        x = qx + offsets[j, 0]
+        y = qy + offsets[j, 1]
+        z = qz + offsets[j, 2]
+        if x < kmin[0] or x > kmax[0] or y < kmin[1] or y > kmax[1] or z < kmin[2] or z > kmax[2]:
+            v = UNKNOWN
+        else:
+            rx = x - kmin[0]
+            ry = y - kmin[1]
+            rz = z - kmin[2]
+            bkey = (rx >> 3) + nbx * ((ry >> 3) + nby * (rz >> 3))
+            if bkey != cached:
+                cached = bkey
+                blk = table_lookup(tkeys, tvals, bkey)
+            v = UNKNOWN if blk < 0 else blocks[blk, (rx & 7) + 8 * (ry & 7) + 64 * (rz & 7)]
+        if v == UNKNOWN:
+            if not unknown_is_obstacle:
+                continue
+        elif v <= 0:
+            continue
+        dx = max(abs(px - (x + 0.5) * res) - half, 0.0)
+        dy = max(abs(py - (y + 0.5) * res) - half, 0.0)
+        dz = max(abs(pz - (z + 0.5) * res) - half, 0.0)
+        if np.sqrt(dx * dx + dy * dy + dz * dz) < clearance:
+            return False
+    return True
+
+
+@njit(cache=True, inline="always")
+def _gain_at_least(i, need, cand, yaw, t_lo, t_hi, targets, R_bc, t_bc, intr, max_range, res, inv_res, kmin, kmax,
+                   nb, tkeys, tvals, blocks, rwc, infr):
+    """``view_gains`` of candidate i (the same tests, the same ray walk), or -1 once it cannot reach ``need``.
+
+    Stopping early is what makes the branch and bound cheap: most candidates
+    fall behind the k-th best gain after a fraction of their targets.
+    """
+    fx, fy, cx, cy, w, h = intr[0], intr[1], intr[2], intr[3], intr[4], intr[5]
+    k0, k1, k2 = kmin[0], kmin[1], kmin[2]
+    R0, R1, R2 = kmax[0] - k0, kmax[1] - k1, kmax[2] - k2
+    nbx, nby = nb[0], nb[1]
+    hmask = tkeys.shape[0] - 1
+    half = 0.5 * res
+    cached = np.int64(-2)
+    blk = np.int64(-1)
+    c = np.cos(yaw[i])
+    s = np.sin(yaw[i])
+    for a in range(3):
+        rwc[0, a] = c * R_bc[0, a] - s * R_bc[1, a]
+        rwc[1, a] = s * R_bc[0, a] + c * R_bc[1, a]
+        rwc[2, a] = R_bc[2, a]
+    ox = cand[i, 0] + c * t_bc[0] - s * t_bc[1]
+    oy = cand[i, 1] + s * t_bc[0] + c * t_bc[1]
+    oz = cand[i, 2] + t_bc[2]
+    # first the frustum (cheap), then the walks: give up once the targets left in the frustum cannot reach need
+    nf = 0
+    for j in range(t_lo[i], t_hi[i]):
+        rx = targets[j, 0] - ox
+        ry = targets[j, 1] - oy
+        rz = targets[j, 2] - oz
+        if rx * rx + ry * ry + rz * rz > max_range * max_range:
+            continue
+        pcx = rwc[0, 0] * rx + rwc[1, 0] * ry + rwc[2, 0] * rz
+        pcy = rwc[0, 1] * rx + rwc[1, 1] * ry + rwc[2, 1] * rz
+        pcz = rwc[0, 2] * rx + rwc[1, 2] * ry + rwc[2, 2] * rz
+        if pcz <= 1e-9:
+            continue
+        u = fx * pcx / pcz + cx
+        v = fy * pcy / pcz + cy
+        if u < -0.5 or u > w - 0.5 or v < -0.5 or v > h - 0.5:
+            continue
+        infr[nf] = j
+        nf += 1
+    g = 0
+    for jj in range(nf):
+        if g + (nf - jj) < need:
+            return -1
+        j = infr[jj]
+        rx = targets[j, 0] - ox
+        ry = targets[j, 1] - oy
+        rz = targets[j, 2] - oz
+        # line of sight: a voxel walk through free voxels only, the target's own voxel excluded
+        length = np.sqrt(rx * rx + ry * ry + rz * rz)
+        if length <= 0.0:
+            continue
+        dx = rx / length
+        dy = ry / length
+        dz = rz / length
+        kx = np.int64(np.floor(ox * inv_res)) - k0
+        ky = np.int64(np.floor(oy * inv_res)) - k1
+        kz = np.int64(np.floor(oz * inv_res)) - k2
+        ex = np.int64(np.floor(targets[j, 0] * inv_res)) - k0
+        ey = np.int64(np.floor(targets[j, 1] * inv_res)) - k1
+        ez = np.int64(np.floor(targets[j, 2] * inv_res)) - k2
+        stx = 1 if dx > 0 else (-1 if dx < 0 else 0)
+        sty = 1 if dy > 0 else (-1 if dy < 0 else 0)
+        stz = 1 if dz > 0 else (-1 if dz < 0 else 0)
+        tmx = ((kx + k0 + 0.5) * res + stx * half - ox) / dx if stx != 0 else np.inf
+        tmy = ((ky + k1 + 0.5) * res + sty * half - oy) / dy if sty != 0 else np.inf
+        tmz = ((kz + k2 + 0.5) * res + stz * half - oz) / dz if stz != 0 else np.inf
+        tdx = res / abs(dx) if stx != 0 else np.inf
+        tdy = res / abs(dy) if sty != 0 else np.inf
+        tdz = res / abs(dz) if stz != 0 else np.inf
+        visible = True
+        while True:
+            if kx == ex and ky == ey and kz == ez:
+                break
+            if kx < 0 or kx > R0 or ky < 0 or ky > R1 or kz < 0 or kz > R2:
+                visible = False  # outside the domain counts as unknown
+                break
+            bkey = (kx >> 3) + nbx * ((ky >> 3) + nby * (kz >> 3))
+            if bkey != cached:
+                cached = bkey
+                hh = np.uint64(bkey)
+                hh ^= hh >> np.uint64(33)
+                hh *= np.uint64(0xFF51AFD7ED558CCD)
+                hh ^= hh >> np.uint64(33)
+                hpos = np.int64(hh & np.uint64(hmask))
+                blk = -1
+                while True:
+                    hk_ = tkeys[hpos]
+                    if hk_ == bkey:
+                        blk = tvals[hpos]
+                        break
+                    if hk_ == -1:
+                        break
+                    hpos = (hpos + 1) & hmask
+            if blk < 0:
+                visible = False
+                break
+            vv = blocks[blk, (kx & 7) + 8 * (ky & 7) + 64 * (kz & 7)]
+            if vv == UNKNOWN or vv > 0:
+                visible = False
+                break
+            if tmx < tmy:
+                if tmx < tmz:
+                    if tmx > length:
+                        break  # numerically past the end: the end voxel is next
+                    kx += stx
+                    tmx += tdx
+                else:
+                    if tmz > length:
+                        break
+                    kz += stz
+                    tmz += tdz
+            else:
+                if tmy < tmz:
+                    if tmy > length:
+                        break
+                    ky += sty
+                    tmy += tdy
+                else:
+                    if tmz > length:
+                        break
+                    kz += stz
+                    tmz += tdz
+        if visible:
+            g += 1
+    return g
+
+
+@njit(cache=True)
+def select_viewpoints(order, group_start, bound, cand, yaw, t_lo, t_hi, targets, R_bc, t_bc, intr, max_range, res,
+                      kmin, kmax, nb, tkeys, tvals, blocks, offsets, lower_bounds, unknown_is_obstacle, clearance,
+                      k, min_gain):
+    """Exact gains of the candidates that can reach a cluster's best ``k``, by branch and bound.
+
+    ``order[group_start[g]:group_start[g + 1]]`` are cluster g's candidates by
+    ``bound`` (an upper bound of the gain) descending. They are evaluated in that
+    order, the clearance (``distance_kernel``) first, then the gain (the walk of
+    ``view_gains``, given up once it cannot reach the k-th best gain so far), until
+    ``k`` safe ones with gain >= ``min_gain`` are known and the k-th best gain
+    exceeds the next bound: no candidate left can enter the best k.
+    Returns (c,) int64 gains: exact for every candidate that can be among its
+    cluster's best k, -1 for the others (not evaluated, unsafe, below ``min_gain``
+    or behind the k best).
+    """
+    gain = np.full(cand.shape[0], -1, np.int64)
+    top = np.empty(k, np.int64)
+    rwc = np.empty((3, 3))
+    most = 0
+    for i in range(t_lo.shape[0]):
+        most = max(most, t_hi[i] - t_lo[i])
+    infr = np.empty(most, np.int64)
+    inv_res = 1.0 / res
+    for g in range(group_start.shape[0] - 1):
+        nt = 0
+        for r in range(group_start[g], group_start[g + 1]):
+            i = order[r]
+            if nt == k and top[k - 1] > bound[i]:
+                break
+            if bound[i] < min_gain:
+                break
+            if clearance > 0.0 and not _is_clear(cand[i, 0], cand[i, 1], cand[i, 2], offsets, lower_bounds, res,
+                                                  inv_res, kmin, kmax, nb, tkeys, tvals, blocks,
+                                                  unknown_is_obstacle, clearance):
+                continue
+            # a tie with the k-th best can still win on distance or order: only a smaller gain is dropped
+            need = top[k - 1] if nt == k else min_gain
+            v = _gain_at_least(i, need, cand, yaw, t_lo, t_hi, targets, R_bc, t_bc, intr, max_range, res, inv_res,
+                               kmin, kmax, nb, tkeys, tvals, blocks, rwc, infr)
+            if v < need:
+                continue
+            gain[i] = v
+            # keep the k best gains found so far, descending
+            if nt < k:
+                top[nt] = v
+                nt += 1
+                p = nt - 1
+            elif v > top[k - 1]:
+                top[k - 1] = v
+                p = k - 1
+            else:
+                continue
+            while p > 0 and top[p - 1] < top[p]:
+                top[p - 1], top[p] = top[p], top[p - 1]
+                p -= 1
+    return gain

@@ -22,6 +22,8 @@ from geoexplore.mapping.viewpoints import ViewpointConfig, viewpoints_for_cluste
 
 log = logging.getLogger(__name__)
 
+_MAX_LABEL = 2**31 - 2**24  # labels live in int32 label blocks
+
 @dataclass(frozen=True)
 class FrontierConfig:
     """Frontier extraction.
@@ -136,9 +138,12 @@ class FrontierTracker:
         self._reset()
 
     def _reset(self):
-        self._hk = np.full(1024, fk.EMPTY, np.int64)
-        self._hv = np.full(1024, -1, np.int64)
-        self._counts = np.zeros(2, np.int64)  # live, tombstones
+        # the frontier set as a block-sparse label grid (see frontier_kernels); sized in _attach
+        self._bidx = np.full(1, -1, np.int32)
+        self._lab = np.full((0, fk.BLOCK_VOXELS), fk.NONE, np.int32)
+        self._bcount = np.zeros(0, np.int32)
+        self._fstack = np.zeros(0, np.int64)
+        self._meta = np.zeros(3, np.int64)  # frontier voxels, blocks ever used, free blocks
         self._comps: dict[int, np.ndarray] = {}  # component label -> sorted linear keys
         self._clusters: dict[int, Frontier] = {}
         self._next_label = 0
@@ -175,7 +180,7 @@ class FrontierTracker:
 
     @property
     def n_frontier_voxels(self) -> int:
-        return int(self._counts[0])
+        return int(self._meta[0])
 
     def _lin_to_keys(self, lin):
         kmin = np.asarray(self._geom[1], np.int64)
@@ -201,23 +206,31 @@ class FrontierTracker:
         if geom != self._geom:
             self._geom = geom
             self._reset()
+            self._bidx = np.full(int(np.prod(fk.grid_shape(m.key_min, m.key_max))), -1, np.int32)
+            self._reserve(256)
             self._cell = max(1, int(round(self.config.max_cluster_extent / m.resolution)))
             return True
         return False
 
     def _reserve(self, extra: int):
-        live, tomb = int(self._counts[0]), int(self._counts[1])
-        cap = self._hk.shape[0]
-        if live + tomb + extra <= cap // 2:
+        """Make room for ``extra`` more label blocks (doubling)."""
+        cap = self._lab.shape[0]
+        free = cap - int(self._meta[1]) + int(self._meta[2])
+        if free >= extra:
             return
-        new_cap = cap
-        while live + extra > new_cap // 4:
+        new_cap = max(cap, 256)
+        while new_cap - cap + free < extra:
             new_cap *= 2
-        nk = np.full(new_cap, fk.EMPTY, np.int64)
-        nv = np.full(new_cap, -1, np.int64)
-        self._counts[0] = fk.hs_rebuild(self._hk, self._hv, nk, nv)
-        self._counts[1] = 0
-        self._hk, self._hv = nk, nv
+        lab = np.full((new_cap, fk.BLOCK_VOXELS), fk.NONE, np.int32)
+        lab[:cap] = self._lab
+        bcount = np.zeros(new_cap, np.int32)
+        bcount[:cap] = self._bcount
+        fstack = np.zeros(new_cap, np.int64)
+        fstack[:cap] = self._fstack
+        self._lab, self._bcount, self._fstack = lab, bcount, fstack
+
+    def _grid(self):
+        return self._bidx, self._lab, self._bcount, self._fstack, self._meta
 
     def recompute(self, m) -> FrontierUpdate:
         """Full recomputation over the map's known voxels (not over Ω)."""
@@ -230,8 +243,10 @@ class FrontierTracker:
         n = m.key_max - kmin + 1
         r = keys - kmin
         lin = np.sort(r[:, 0] + n[0] * (r[:, 1] + n[1] * r[:, 2]))
-        self._reserve(lin.size)
-        fk.hs_insert_many(self._hk, self._hv, lin, self._counts)
+        b = r >> fk.BLOCK_SHIFT
+        nbx, nby, _ = fk.grid_shape(m._kmin, m._kmax)
+        self._reserve(int(np.unique(b[:, 0] + nbx * (b[:, 1] + nby * b[:, 2])).size))
+        fk.grid_insert(lin, m._kmin, m._kmax, *self._grid())
         added = self._relabel(m, lin)
         self._seen_scan = m.scan_count
         return FrontierUpdate(tuple(added), removed, int(lin.size), self.n_frontier_voxels, True)
@@ -247,7 +262,7 @@ class FrontierTracker:
             ``m.last_scan.changed_keys`` (valid when exactly one scan was inserted since).
         """
         self._view = m
-        if self._attach(m):
+        if self._attach(m) or self._next_label > _MAX_LABEL:
             return self.recompute(m)
         if changed_keys is None:
             if m.scan_count == self._seen_scan:
@@ -263,20 +278,20 @@ class FrontierTracker:
         kmin, kmax = m._kmin, m._kmax
         parts, first, n_tested = [], 0, 0
         while True:
-            out = fk.frontier_delta(ck, first, *_map_arrays(m), self._hk, self._hv, self._counts)
+            out = fk.frontier_delta(ck, first, *_map_arrays(m), *self._grid())
             parts.append(out[:3])
             n_tested += int(out[3])
             first = int(out[4])
             if first >= ck.shape[0]:
                 break
-            self._reserve(max(1024, int(self._counts[0])))
+            self._reserve(max(256, self._lab.shape[0]))
         added, removed, rlab = (np.concatenate([p[i] for p in parts]) for i in range(3))
         if added.size == 0 and removed.size == 0:
             return FrontierUpdate((), (), int(n_tested), self.n_frontier_voxels, False)
         # components that lost a voxel or touch a new frontier voxel are re-labelled
         affected = set(np.unique(rlab).tolist())
         if added.size:
-            affected.update(np.unique(fk.neighbour_labels(added, kmin, kmax, self._hk, self._hv,
+            affected.update(np.unique(fk.neighbour_labels(added, kmin, kmax, self._bidx, self._lab,
                                                           self._cell)).tolist())
         seeds = [added] + [self._comps[c] for c in sorted(affected) if c in self._comps]
         removed_ids = self._drop_components(affected)
@@ -295,24 +310,48 @@ class FrontierTracker:
     def _relabel(self, m, seeds: np.ndarray) -> list:
         """Label the components reachable from ``seeds``; build the reported clusters. Returns new ids."""
         first = self._next_label
+        if first > _MAX_LABEL:
+            raise MappingError("frontier labels exhausted; call recompute()")  # int32 labels in the grid
         lins, offsets, olds = fk.relabel_components(np.ascontiguousarray(seeds, np.int64), m._kmin, m._kmax,
-                                                    self._hk, self._hv, first, max(1, self.n_frontier_voxels),
+                                                    self._bidx, self._lab, first, max(1, self.n_frontier_voxels),
                                                     self._cell)
         # safety net: a component reached that was not marked affected is dropped too
         stray = [c for c in np.unique(olds[olds >= 0]).tolist() if c in self._comps]
         if stray:
             log.warning("frontier relabel reached %d components not marked affected", len(stray))
             self._drop_components(stray)
+        nc = offsets.size - 1
+        self._next_label = first + nc
+        if nc == 0:
+            return []
+        # every component's keys sorted at once: sort by (component, linear key)
+        sizes = np.diff(offsets)
+        span = int(np.prod(m._kmax - m._kmin + 1))
+        comb = np.sort(np.repeat(np.arange(nc, dtype=np.int64), sizes) * span + lins)
+        lins = comb - np.repeat(np.arange(nc, dtype=np.int64), sizes) * span
+        big = np.flatnonzero(sizes >= self.config.min_cluster_size)
+        if big.size:
+            blin = lins if big.size == nc else lins[np.repeat(sizes >= self.config.min_cluster_size, sizes)]
+            bsz = sizes[big]
+            bstart = np.concatenate([[0], np.cumsum(bsz)])
+            keys = _ro(self._lin_to_keys(blin))
+            voxels = _ro(m.centers_of(keys))
+            centroids = np.add.reduceat(voxels, bstart[:-1], axis=0) / bsz[:, None]
         added = []
-        for c in range(offsets.size - 1):
+        j = 0
+        for c in range(nc):
             label = first + c
-            comp = np.sort(lins[offsets[c]:offsets[c + 1]])
-            self._comps[label] = comp
-            if comp.size >= self.config.min_cluster_size:
-                # a reported cluster is its component (id = label, stable while unchanged)
-                self._clusters[label] = self._make_frontier(m, label, self._lin_to_keys(comp))
+            self._comps[label] = lins[offsets[c]:offsets[c + 1]].copy()
+            if sizes[c] >= self.config.min_cluster_size:
+                # a reported cluster is its component (id = label, stable while unchanged); copies, so a
+                # long-lived cluster does not keep this batch's arrays alive
+                s0, s1 = bstart[j], bstart[j + 1]
+                self._clusters[label] = Frontier(label, _ro(keys[s0:s1].copy()), _ro(voxels[s0:s1].copy()),
+                                                 _ro(centroids[j].copy()), ())
+                if self.config.compute_viewpoints:
+                    self._pending.add(label)
                 added.append(label)
-        self._next_label = first + offsets.size - 1
+                j += 1
         return added
 
     def _make_frontier(self, m, cid: int, keys: np.ndarray) -> Frontier:
@@ -347,21 +386,28 @@ class FrontierTracker:
 def warmup() -> None:
     """Compile (or load from numba's on-disk cache) every mapping kernel on a tiny map.
 
-    The first use of each kernel otherwise pays this inside the caller's loop.
+    The first use of each kernel otherwise pays this inside the caller's loop. Both
+    argument flavours are warmed: the live map (writable arrays) and a
+    :class:`MapSnapshot` (read-only arrays, a separate numba specialisation).
     """
     from geoexplore.mapping.occupancy import OccupancyMap
 
-    m = OccupancyMap(0.1, ((-1.0, -1.0, -1.0), (1.0, 1.0, 1.0)))
     g = np.linspace(-0.5, 0.5, 5)
     pts = np.stack(np.meshgrid([0.8], g, g, indexing="ij"), -1).reshape(-1, 3)
-    m.insert_scan(pts, [-0.5, 0.0, 0.0], max_range=1.0)
-    m.insert_scan(pts, [-0.5, 0.0, 0.0], max_range=5.0)
-    ft = FrontierTracker(FrontierConfig(min_cluster_size=1))
-    ft.update(m)
-    ft.update(m.snapshot())
-    ft.recompute(m)
-    _ = ft.frontiers
-    m.state_at(pts)
-    m.distance_to_obstacle(pts, unknown_is_obstacle=True, max_distance=0.3)
-    m.segments_blocked(pts, pts[::-1])
-    m.occupied_centers()
+    vcfg = ViewpointConfig(radii=(0.3,), n_angles=8, heights=(0.0,), clearance=0.1, unknown_is_obstacle=False,
+                           max_range=2.0)
+    for snapshot in (False, True):
+        m = OccupancyMap(0.1, ((-1.0, -1.0, -1.0), (1.0, 1.0, 1.0)))
+        ft = FrontierTracker(FrontierConfig(min_cluster_size=1), vcfg)
+        m.insert_scan(pts, [-0.5, 0.0, 0.0], max_range=1.0)
+        ft.update(m.snapshot() if snapshot else m)  # first contact: the full recomputation
+        _ = ft.frontiers
+        m.insert_scan(pts, [-0.5, 0.1, 0.0], max_range=5.0)
+        view = m.snapshot() if snapshot else m
+        ft.update(view)  # the incremental path
+        _ = ft.frontiers
+        ft.refresh_viewpoints(view, only_unsafe=False)
+        view.state_at(pts)
+        view.distance_to_obstacle(pts, unknown_is_obstacle=True, max_distance=0.3)
+        view.segments_blocked(pts, pts[::-1])
+        view.occupied_centers()

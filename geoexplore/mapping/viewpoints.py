@@ -15,7 +15,6 @@ import numpy as np
 from geoexplore.errors import MappingError
 from geoexplore.geometry import ARDRONE_FRONT, PinholeCamera
 from geoexplore.geometry.transforms import T_BODY_CAM
-from geoexplore.mapping.raycast import view_gains
 
 
 @dataclass(frozen=True)
@@ -144,64 +143,74 @@ def viewpoints_for_clusters(view, keys_list, config: ViewpointConfig | None = No
                             camera: PinholeCamera | None = None, T_body_cam: np.ndarray | None = None) -> list:
     """:func:`viewpoints_for_cluster` for many clusters at once (one pass of each kernel).
 
+    Every candidate that is inside Ω and in known free space gets an upper bound of
+    its gain (its targets inside the frustum, no line of sight). Per cluster the
+    candidates are then evaluated best bound first (clearance, then the exact gain by
+    ray casting) until the best ``max_viewpoints`` are certain: the result is the
+    same as evaluating every candidate, at a fraction of the ray casts.
+
     Returns a list with one tuple of Viewpoint per cluster, in the order given.
     """
+    from geoexplore.mapping import frontier_kernels as fk
+
     cfg = config or ViewpointConfig()
     cam = camera or ARDRONE_FRONT
     Tbc = T_BODY_CAM if T_body_cam is None else np.asarray(T_body_cam, float)
     out = [()] * len(keys_list)
     res = view.resolution
-    centroids, targets, t_off, live = [], [], [0], []
-    for ci, keys in enumerate(keys_list):
-        keys = np.asarray(keys, dtype=np.int64).reshape(-1, 3)
-        if keys.shape[0] == 0:
-            continue
-        tk = cluster_unknown_neighbours(view, keys)
-        if tk.shape[0] == 0:
-            continue
-        if tk.shape[0] > cfg.max_targets:
-            tk = tk[np.linspace(0, tk.shape[0] - 1, cfg.max_targets).round().astype(np.int64)]
-        live.append(ci)
-        centroids.append(((keys + 0.5) * res).mean(axis=0))
-        targets.append((tk + 0.5) * res)
-        t_off.append(t_off[-1] + tk.shape[0])
-    if not live:
+    keys_list = [np.asarray(k, dtype=np.int64).reshape(-1, 3) for k in keys_list]
+    if not keys_list:
         return out
-    centroids = np.array(centroids)
-    targets = np.ascontiguousarray(np.concatenate(targets))
-    t_off = np.array(t_off, dtype=np.int64)
+    sizes = np.array([k.shape[0] for k in keys_list], dtype=np.int64)
+    offsets = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
+    all_keys = np.ascontiguousarray(np.concatenate(keys_list))
+    tk, t_off = fk.cluster_targets(all_keys, offsets, int(cfg.max_targets),
+                                   view._kmin, view._kmax, view._nb, view._tkeys, view._tvals, view._blocks)
+    # clusters without an unknown neighbour have no viewpoint
+    live = np.flatnonzero(np.diff(t_off) > 0)
+    if live.size == 0:
+        return out
+    t_off = np.concatenate([[0], t_off[live + 1]]).astype(np.int64)
+    targets = np.ascontiguousarray((tk + 0.5) * res)
+    centroids = np.add.reduceat((all_keys + 0.5) * res, offsets[live], axis=0) / sizes[live, None]
     base = candidate_positions(np.zeros(3), cfg)
     cand = (centroids[:, None, :] + base[None, :, :]).reshape(-1, 3)
-    owner = np.repeat(np.arange(len(live)), base.shape[0])
+    owner = np.repeat(np.arange(live.size), base.shape[0])
     margin = min(cfg.clearance, 0.49 * float(view.domain.size.min()))
     lo = view._kmin * res + margin
     hi = (view._kmax + 1) * res - margin
     keep = np.all((cand >= lo) & (cand <= hi), axis=1)
     cand, owner = cand[keep], owner[keep]
     keep = view.state_at(cand) == 0 if cand.shape[0] else np.zeros(0, bool)
-    cand, owner = cand[keep], owner[keep]
-    if cfg.clearance > 0 and cand.shape[0]:
-        d = view.distance_to_obstacle(cand, unknown_is_obstacle=cfg.unknown_is_obstacle,
-                                      max_distance=cfg.clearance)
-        keep = d >= cfg.clearance
-        cand, owner = cand[keep], owner[keep]
+    cand, owner = np.ascontiguousarray(cand[keep]), owner[keep]
     if cand.shape[0] == 0:
         return out
-    cand = np.ascontiguousarray(cand)
     yaw = np.arctan2(centroids[owner, 1] - cand[:, 1], centroids[owner, 0] - cand[:, 0])
     intr = np.array([cam.fx, cam.fy, cam.cx, cam.cy, cam.width, cam.height], dtype=np.float64)
-    gain = view_gains(cand, yaw, t_off[owner], t_off[owner + 1], targets, np.ascontiguousarray(Tbc[:3, :3]),
-                      np.ascontiguousarray(Tbc[:3, 3]), intr, float(cfg.max_range), res, 1.0 / res, view._kmin,
-                      view._kmax, view._nb, view._tkeys, view._tvals, view._blocks)
+    R_bc = np.ascontiguousarray(Tbc[:3, :3])
+    t_bc = np.ascontiguousarray(Tbc[:3, 3])
+    t_lo = np.ascontiguousarray(t_off[owner])
+    t_hi = np.ascontiguousarray(t_off[owner + 1])
+    bound = fk.frustum_counts(cand, yaw, t_lo, t_hi, targets, R_bc, t_bc, intr, float(cfg.max_range))
     near = np.linalg.norm(cand - centroids[owner], axis=1)
+    idx = np.arange(cand.shape[0])
+    by_bound = np.lexsort((idx, near, -bound, owner))
+    group_start = np.searchsorted(owner[by_bound], np.arange(live.size + 1), side="left").astype(np.int64)
+    if cfg.clearance > 0:
+        off, lb = view._offsets(cfg.clearance)
+    else:
+        off, lb = np.zeros((0, 3), np.int64), np.zeros(0)
+    gain = fk.select_viewpoints(by_bound, group_start, bound, cand, yaw, t_lo, t_hi, targets, R_bc, t_bc, intr,
+                                float(cfg.max_range), res, view._kmin, view._kmax, view._nb, view._tkeys,
+                                view._tvals, view._blocks, off, lb, bool(cfg.unknown_is_obstacle),
+                                float(cfg.clearance), int(cfg.max_viewpoints), int(cfg.min_gain))
     # per cluster: best gain first; ties nearer to the centroid, then sampling order (deterministic)
-    order = np.lexsort((np.arange(cand.shape[0]), near, -gain, owner))
-    ok = gain[order] >= cfg.min_gain
-    order = order[ok]
+    order = np.lexsort((idx, near, -gain, owner))
+    order = order[gain[order] >= max(cfg.min_gain, 0)]
     own_sorted = owner[order]
-    starts = np.searchsorted(own_sorted, np.arange(len(live)), side="left")
-    ends = np.searchsorted(own_sorted, np.arange(len(live)), side="right")
-    for j, ci in enumerate(live):
+    starts = np.searchsorted(own_sorted, np.arange(live.size), side="left")
+    ends = np.searchsorted(own_sorted, np.arange(live.size), side="right")
+    for j, ci in enumerate(live.tolist()):
         sel = order[starts[j]:min(ends[j], starts[j] + cfg.max_viewpoints)]
         out[ci] = tuple(Viewpoint(cand[i], float(yaw[i]), int(gain[i])) for i in sel)
     return out
