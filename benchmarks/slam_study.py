@@ -15,6 +15,7 @@ goes to ``--doc`` and the images to docs/img/slam_study/. ``--quick`` uses 4 sho
 
 import argparse
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -74,13 +75,15 @@ def run_geoexplore(seq, images, out: Path, seed: int, downscale: float = 1.0) ->
     if downscale != 1.0:
         images = [cv2.resize(im, (cam.width, cam.height), interpolation=cv2.INTER_AREA) for im in images]
     slam = Slam(cam, SlamConfig(seed=seed))
-    wall, n_after, started = 0.0, 0, False
+    wall, cpu, n_after, started = 0.0, 0.0, 0, False
+    load0 = os.getloadavg()[0]
     t_all = time.perf_counter()
     for t, im in zip(seq.timestamps.tolist(), images):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         r = slam.track(im, t)
         if started:
             wall += time.perf_counter() - t0
+            cpu += time.process_time() - c0
             n_after += 1
         started = started or r.state == "ok"
     total = time.perf_counter() - t_all
@@ -91,8 +94,10 @@ def run_geoexplore(seq, images, out: Path, seed: int, downscale: float = 1.0) ->
     init = st["init_frame"] if st["init_frame"] is not None else len(images)
     after = max(st["frames"] - init - 1, 0)
     tracked = (st["tracked"] - 1) / after if after else 0.0
+    # process CPU time per frame is far less sensitive than wall FPS to other jobs on the cores
     return {"fps": n_after / wall if wall > 0 else None, "time_s": total, "tracked": tracked,
-            "points": st["map_points"], "loops": st["loops"]}
+            "points": st["map_points"], "loops": st["loops"], "cpu_ms": 1e3 * cpu / n_after if n_after else None,
+            "load": 0.5 * (load0 + os.getloadavg()[0])}
 
 
 def evaluate(gt_tum: Path, ests: list, out: Path, gt_cloud: Path | None = None, clouds=()) -> dict:
@@ -154,13 +159,15 @@ def main(argv=None) -> int:
                 pout = work / "res" / name / f"orbslam3_r{r}"
                 print(f"[study] {name}: ORB-SLAM3 run {r}", file=sys.stderr, flush=True)
                 try:
+                    load0 = os.getloadavg()[0]
                     p = run_peer(args.peer_python, str(SHARED / "tools" / "orbslam3_peer"), sd, args.peer_vocab,
                                  args.peer_settings, pout)
+                    p["load"] = 0.5 * (load0 + os.getloadavg()[0])
                     pest = pout.parent / f"orbslam3_run{r}.txt"
                     if (pout / "est.txt").is_file() and (pout / "est.txt").stat().st_size > 0:
                         shutil.copy(pout / "est.txt", pest)
                         ests.append(pest)
-                    figs[("orbslam3", r)] = {"fps": p["fps"], "tracked": p["tracked"]}
+                    figs[("orbslam3", r)] = {"fps": p["fps"], "tracked": p["tracked"], "load": p["load"]}
                 except subprocess.CalledProcessError as exc:
                     print(f"  peer failed: {exc}", file=sys.stderr)
         gt_cloud = sd / "gt_cloud.ply"
@@ -178,7 +185,8 @@ def main(argv=None) -> int:
             records.append(RunRecord(name, "geoexplore" if system == "geoexplore" else "ORB-SLAM3", str(r),
                                      ape_rmse=e.get("rmse"), n_points=f.get("points"),
                                      cloud_median=c.get("cloud_median"), time_s=f.get("time_s"), fps=f.get("fps")))
-            tracked_rows.append((name, system, r, f.get("tracked"), f.get("loops")))
+            tracked_rows.append((name, system, r, f.get("tracked"), f.get("loops"), f.get("fps"), f.get("cpu_ms"),
+                                 f.get("load")))
         for src_dir, figs_wanted in ((work / "res" / name / "eval", ("fig09", "fig10", "fig11")),
                                      (work / "res" / name / "eval_cloud", ("fig12", "fig13"))):
             for png in sorted(src_dir.glob("fig*.png")) if src_dir.is_dir() else []:
@@ -263,11 +271,28 @@ def _document(args, grid, runs, rows, tracked_rows, fig_links, f14, img, to_mark
               "cloud error = median distance of the map points to the ground-truth cloud after the trajectory's "
               "Sim(3) (geoexplore only: the peer runner writes no map); FPS = frames after initialisation / wall "
               "time of their processing, frames preloaded.", "", to_markdown(rows),
-              "", "Fraction of frames tracked after initialisation, and loops closed:", "",
-              "| sequence | system | run | tracked | loops |", "|---|---|---|---|---|"]
-    for name, system, r, tr, loops in tracked_rows:
+              "", "Per run: fraction of frames tracked after initialisation, loops closed, FPS, process CPU time "
+              "per frame after initialisation (geoexplore; the peer's threads are not measured) and the load "
+              "average during the run:", "",
+              "| sequence | system | run | tracked | loops | FPS | CPU ms/frame | load |",
+              "|---|---|---|---|---|---:|---:|---:|"]
+
+    def num(v, fmt):
+        return "–" if v is None else format(v, fmt)
+
+    for name, system, r, tr, loops, fps, cpu_ms, load in tracked_rows:
         tr_txt = f"{100 * tr:.1f} %" if tr is not None else "–"
-        lines.append(f"| {name} | {system} | {r} | {tr_txt} | {'' if loops is None else loops} |")
+        lines.append(f"| {name} | {system} | {r} | {tr_txt} | {'' if loops is None else loops} | {num(fps, '.1f')} "
+                     f"| {num(cpu_ms, '.1f')} | {num(load, '.1f')} |")
+    lines += ["", "FPS ratio geoexplore / ORB-SLAM3 (medians of the runs above):", ""]
+    for name, *_ in grid:
+        med = {}
+        for system in ("geoexplore", "orbslam3"):
+            v = [row[5] for row in tracked_rows if row[0] == name and row[1] == system and row[5] is not None]
+            med[system] = float(np.median(v)) if v else None
+        if med["geoexplore"] and med["orbslam3"]:
+            lines.append(f"- `{name}`: {med['geoexplore']:.1f} / {med['orbslam3']:.1f} = "
+                         f"**{med['geoexplore'] / med['orbslam3']:.2f}×**")
     lines += ["", "## Fig. 14: ATE and FPS against the image downscale", "",
               "| downscale | ATE RMSE (Sim3) | FPS |", "|---|---|---|"]
     for ds, ate, fps in f14:

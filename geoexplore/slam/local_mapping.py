@@ -16,6 +16,7 @@ from geoexplore.slam.config import MappingConfig
 from geoexplore.slam.initializer import triangulate
 from geoexplore.slam.map import Keyframe, Map
 from geoexplore.slam.matching import TH_LOW, search_by_projection, search_for_triangulation
+from geoexplore.slam.tracking import gather_points
 
 log = logging.getLogger(__name__)
 
@@ -161,25 +162,34 @@ class LocalMapper:
         for nb in nbs:
             if not pids:
                 break
-            cand = [p for p in pids if p in m.points and nb.id not in m.points[p].observations]
+            pts = m.points
+            cand = [p for p in pids if p in pts and nb.id not in pts[p].observations]
             if not cand:
                 continue
-            xyz, desc, normal, dmax, dmin = m.point_arrays(cand)
+            cand_pts = [pts[p] for p in cand]
+            (xyz,) = gather_points(cand_pts, "xyz")
             T = nb.T_cam_world
             pc = xyz @ T[:3, :3].T + T[:3, 3]
             z = pc[:, 2]
             zs = np.where(z > 1e-9, z, 1e-9)
             uv = np.c_[K[0, 0] * pc[:, 0] / zs + K[0, 2], K[1, 1] * pc[:, 1] / zs + K[1, 2]]
-            po = xyz - nb.center
+            # in front first (positions only), then the distance range and viewing angle on those
+            front = np.flatnonzero(z > 0)
+            if len(front) == 0:
+                continue
+            normal, dmax, dmin = gather_points([cand_pts[i] for i in front.tolist()], "normal", "max_distance",
+                                               "min_distance")
+            po = xyz[front] - nb.center
             dist = np.linalg.norm(po, axis=1)
-            vis = (z > 0) & (dist >= 0.8 * dmin) & (dist <= 1.2 * dmax)
-            vis &= (po * normal).sum(1) >= 0.5 * dist
-            vi = np.flatnonzero(vis)
+            ok = (dist >= 0.8 * dmin) & (dist <= 1.2 * dmax)
+            ok &= (po * normal).sum(1) >= 0.5 * dist
+            vi = front[ok]
             if len(vi) == 0:
                 continue
             f = nb.features
-            lv = m.predict_levels(dist[vi], dmax[vi])
-            q, c = search_by_projection(uv[vi], desc[vi], lv, f.uv_un, f.descriptors, f.levels,
+            lv = m.predict_levels(dist[ok], dmax[ok])
+            (desc_vi,) = gather_points([cand_pts[i] for i in vi.tolist()], "descriptor")
+            q, c = search_by_projection(uv[vi], desc_vi, lv, f.uv_un, f.descriptors, f.levels,
                                         3.0 * f.scale_factor**lv, max_dist=TH_LOW, ratio=1.0, level_window=(-1, 1))
             for qq, cc in zip(q.tolist(), c.tolist()):
                 mp = m.points.get(cand[vi[qq]])
@@ -271,23 +281,33 @@ class LocalMapper:
         m = self.map
         culled = 0
         # ORB-SLAM checks every covisible keyframe; the local window is where new redundancy appears
+        pts, kfs = m.points, m.keyframes
+        levels: dict[int, list] = {}  # keyframe id -> keypoint levels as a list (numpy scalar reads are slow)
+
+        def level_list(kid):
+            lv = levels.get(kid)
+            if lv is None:
+                lv = levels[kid] = kfs[kid].features.levels.tolist()
+            return lv
+
         for nb in m.covisible(kf, self.cfg.ba_window):
             if nb.id == 0 or nb.id == kf.id:
                 continue
             pids = np.flatnonzero(nb.point_ids >= 0)
+            nb_levels = level_list(nb.id)
             n_pts, n_red = 0, 0
-            for idx in pids.tolist():
-                mp = m.points.get(int(nb.point_ids[idx]))
+            for idx, pid in zip(pids.tolist(), nb.point_ids[pids].tolist()):
+                mp = pts.get(pid)
                 if mp is None:
                     continue
                 n_pts += 1
                 if len(mp.observations) > 3:
-                    lvl = nb.features.levels[idx]
+                    lvl = nb_levels[idx] + 1
                     n_obs = 0
                     for kid, j in mp.observations.items():
-                        if kid == nb.id or kid not in m.keyframes:
+                        if kid == nb.id or kid not in kfs:
                             continue
-                        if m.keyframes[kid].features.levels[j] <= lvl + 1:
+                        if level_list(kid)[j] <= lvl:
                             n_obs += 1
                             if n_obs >= 3:
                                 break

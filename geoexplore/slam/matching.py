@@ -5,6 +5,8 @@ Hamming distances come from OpenCV's brute-force matcher (full masked searches) 
 from ``numpy.bitwise_count`` on 64-bit words (candidate pairs from a window search).
 """
 
+import itertools
+
 import numpy as np
 
 # ORBmatcher: TH_HIGH for projection searches, TH_LOW for initialisation and triangulation.
@@ -45,9 +47,21 @@ def rotation_consistent(angles1: np.ndarray, angles2: np.ndarray) -> np.ndarray:
     return np.isin(bins, keep_bins)
 
 
+def _order_by(major: np.ndarray, dist: np.ndarray) -> np.ndarray:
+    """``np.lexsort((dist, major))``: by ``major``, then ``dist``, ties in input order.
+
+    Hamming distances are integers in [0, 256]: then one stable argsort of ``major * 257 + dist``
+    gives the same order at a third of lexsort's cost.
+    """
+    if len(dist) and np.all(dist == np.floor(dist)) and dist.min() >= 0 and dist.max() <= 256:
+        key = np.asarray(major, np.int64) * 257 + dist.astype(np.int64)
+        return np.argsort(key, kind="stable")
+    return np.lexsort((dist, major))
+
+
 def _best_two(q: np.ndarray, c: np.ndarray, dist: np.ndarray, n_q: int):
     """Per query: best candidate, its distance, and the second-best distance (inf when none)."""
-    order = np.lexsort((dist, q))
+    order = _order_by(q, dist)
     q, c, dist = q[order], c[order], dist[order]
     first = np.r_[True, q[1:] != q[:-1]]
     fi = np.flatnonzero(first)
@@ -64,7 +78,7 @@ def _unique_targets(qi, ti, d):
     """Keep one match per target index: the one with the smallest distance."""
     if len(qi) == 0:
         return qi, ti, d
-    order = np.lexsort((d, ti))
+    order = _order_by(ti, d)
     ti_s = ti[order]
     first = np.r_[True, ti_s[1:] != ti_s[:-1]]
     keep = np.sort(order[first])
@@ -116,12 +130,12 @@ def search_by_projection(proj_uv, proj_desc, proj_level, frame_uv, frame_desc, f
         tree = cKDTree(frame_uv)
     r = np.broadcast_to(np.asarray(radius, dtype=np.float64), (n,))
     lists = tree.query_ball_point(proj_uv, r, return_sorted=False)
-    lens = np.fromiter((len(x) for x in lists), dtype=np.intp, count=n)
+    lens = np.fromiter(map(len, lists), dtype=np.intp, count=n)
     if lens.sum() == 0:
         e = np.zeros(0, np.intp)
         return e, e.copy()
     q = np.repeat(np.arange(n), lens)
-    c = np.fromiter((j for x in lists for j in x), dtype=np.intp, count=int(lens.sum()))
+    c = np.fromiter(itertools.chain.from_iterable(lists), dtype=np.intp, count=int(lens.sum()))
     lvl = frame_levels[c]
     pl = np.asarray(proj_level)[q]
     ok = (lvl >= pl + level_window[0]) & (lvl <= pl + level_window[1])

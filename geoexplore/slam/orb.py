@@ -20,6 +20,7 @@ Gaussian-blurred level image by ``cv2.ORB.compute`` with the orientations given.
 
 import functools
 import logging
+import operator
 from dataclasses import dataclass
 
 import numpy as np
@@ -32,6 +33,9 @@ log = logging.getLogger(__name__)
 PATCH_SIZE = 31
 HALF_PATCH = 15
 EDGE_THRESHOLD = 19
+# KeyPoint attributes read in C by map() instead of a Python generator per keypoint
+_RESPONSE = operator.attrgetter("response")
+_CLASS_ID = operator.attrgetter("class_id")
 
 
 @dataclass(frozen=True)
@@ -246,13 +250,12 @@ class OrbExtractor:
         ncx, ncy = int(np.ceil((w - 2 * border) / cs)), int(np.ceil((h - 2 * border) / cs))
         kps = self._fast_hi.detect(inner)
         occupied = np.zeros(ncx * ncy, bool)
+        xy_parts, sc_parts = [], []
         if kps:
             p_all = cv2.KeyPoint_convert(kps)
             occupied[(p_all[:, 1] // cs).astype(np.int64) * ncx + (p_all[:, 0] // cs).astype(np.int64)] = True
-        xy_parts, sc_parts = [], []
-        if kps:
-            xy_parts.append(cv2.KeyPoint_convert(kps).astype(np.float64))
-            sc_parts.append(np.fromiter((k.response for k in kps), np.float64, len(kps)))
+            xy_parts.append(p_all.astype(np.float64))
+            sc_parts.append(np.fromiter(map(_RESPONSE, kps), np.float64, len(kps)))
         empty = np.flatnonzero(~occupied)
         if 0 < len(empty) <= max(4, len(occupied) // 4):
             # few empty cells: FAST 7 on each cell's crop (3-px margin for the Bresenham ring), as ORB-SLAM
@@ -270,7 +273,8 @@ class OrbExtractor:
                 keep = np.flatnonzero((p[:, 0] >= x0) & (p[:, 0] < x0 + cs) & (p[:, 1] >= y0) & (p[:, 1] < y0 + cs))
                 if len(keep):
                     xy_parts.append(p[keep])
-                    sc_parts.append(np.fromiter((low[i].response for i in keep.tolist()), np.float64, len(keep)))
+                    sc_parts.append(np.fromiter(map(_RESPONSE, map(low.__getitem__, keep.tolist())), np.float64,
+                                                len(keep)))
         elif len(empty):
             low = self._fast.detect(inner)
             if low:
@@ -281,7 +285,8 @@ class OrbExtractor:
                     keep = keep[:: int(np.ceil(len(keep) / (8 * n_want)))]
                 if len(keep):
                     xy_parts.append(p[keep].astype(np.float64))
-                    sc_parts.append(np.fromiter((low[i].response for i in keep.tolist()), np.float64, len(keep)))
+                    sc_parts.append(np.fromiter(map(_RESPONSE, map(low.__getitem__, keep.tolist())), np.float64,
+                                                len(keep)))
         if not xy_parts:
             return np.zeros((0, 2)), np.zeros(0)
         return np.concatenate(xy_parts) + border, np.concatenate(sc_parts)
@@ -302,12 +307,13 @@ class OrbExtractor:
             sel = _even_select(xy - border, score, n_want, w - 2 * border, h - 2 * border)
             xy, score = xy[sel], score[sel]
             ang = intensity_centroid_angles(limg, xy.astype(np.intp))
-            kp_list = [cv2.KeyPoint(float(x), float(y), float(PATCH_SIZE), float(a), float(r), 0, int(i))
-                       for i, (x, y, a, r) in enumerate(zip(xy[:, 0], xy[:, 1], ang, score))]
+            # plain Python floats: building KeyPoints from numpy scalars costs a conversion per argument
+            kp_list = list(map(cv2.KeyPoint, xy[:, 0].tolist(), xy[:, 1].tolist(), [float(PATCH_SIZE)] * len(xy),
+                               ang.tolist(), score.tolist(), [0] * len(xy), range(len(xy))))
             kp_out, desc = self._brief.compute(limg, kp_list)
             if desc is None or not kp_out:
                 continue
-            idx = np.fromiter((k.class_id for k in kp_out), dtype=np.intp, count=len(kp_out))
+            idx = np.fromiter(map(_CLASS_ID, kp_out), dtype=np.intp, count=len(kp_out))
             # level pixel centres to level-0 pixels with the pixel-centre convention, x0 = (x + 0.5) s - 0.5,
             # and the exact per-axis factor of the rounded level size (ORB-SLAM's x * s is biased by
             # 0.5 (s - 1) px, 1.3 px at level 7)

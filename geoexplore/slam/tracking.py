@@ -5,7 +5,10 @@ Functions take the map and the frame explicitly; the only state is in :class:`Fr
 Pose optimisation is the GTSAM back end's :func:`geoexplore.slam.backend.optimize_pose`.
 """
 
+import itertools
 import logging
+import operator
+from collections import Counter
 from dataclasses import dataclass
 
 import numpy as np
@@ -103,6 +106,34 @@ def project(T_cam_world: np.ndarray, xyz: np.ndarray, K: np.ndarray):
     return uv, z
 
 
+_XYZ = operator.attrgetter("xyz")
+_DESC = operator.attrgetter("descriptor")
+_NORMAL = operator.attrgetter("normal")
+_DMAX = operator.attrgetter("max_distance")
+_DMIN = operator.attrgetter("min_distance")
+
+
+def gather_points(points: list, *fields: str):
+    """Arrays of map point attributes, in the order of ``points`` (a list of MapPoint).
+
+    ``fields`` are among ``"xyz"`` (n, 3), ``"descriptor"`` (n, 32) uint8, ``"normal"`` (n, 3),
+    ``"max_distance"`` and ``"min_distance"`` (n,). One ``np.concatenate`` of the per-point arrays
+    is faster than ``np.array`` of a list of them, and callers fetch only what a test still needs
+    (the frustum test needs the positions of every candidate, the descriptors only of the visible).
+    """
+    n = len(points)
+    out = []
+    for name in fields:
+        if name in ("xyz", "normal"):
+            get = _XYZ if name == "xyz" else _NORMAL
+            out.append(np.concatenate(list(map(get, points))).reshape(n, 3) if n else np.zeros((0, 3)))
+        elif name == "descriptor":
+            out.append(np.concatenate(list(map(_DESC, points))).reshape(n, 32) if n else np.zeros((0, 32), np.uint8))
+        else:
+            out.append(np.fromiter(map(_DMAX if name == "max_distance" else _DMIN, points), np.float64, n))
+    return out
+
+
 def optimize_frame_pose(frame: Frame, map_: Map, K: np.ndarray, T_init: np.ndarray, cfg: TrackingConfig,
                         min_inliers: int = 10, rounds: int | None = None):
     """Pose-only optimisation of ``frame`` over its matches; marks outliers and drops them.
@@ -148,9 +179,13 @@ def track_with_motion_model(frame: Frame, last: Frame, velocity: np.ndarray, map
     idx, pids = idx[alive], pids[alive]
     if len(pids) < cfg.min_motion_matches:
         return backend.PoseOptResult(T_pred, np.zeros(0, bool), 0, False, "too few points in the last frame")
-    xyz, desc, _, _, _ = map_.point_arrays(pids.tolist())
+    pts = list(map(map_.points.__getitem__, pids.tolist()))
+    (xyz,) = gather_points(pts, "xyz")
     uv, z = project(T_pred, xyz, K)
     vis = (z > 0) & bounds.contains(uv)
+    desc = np.zeros((len(pts), 32), np.uint8)
+    vis_i = np.flatnonzero(vis)
+    (desc[vis_i],) = gather_points([pts[i] for i in vis_i.tolist()], "descriptor")
     lv = last.features.levels[idx]
     f = frame.features
     scale = f.scale_factor ** lv
@@ -202,13 +237,10 @@ def local_keyframes(frame: Frame, map_: Map, max_kfs: int) -> tuple[list, Keyfra
     reference : Keyframe or None
         The keyframe sharing most points (the new reference keyframe).
     """
-    counts: dict[int, int] = {}
-    for pid in frame.point_ids[frame.point_ids >= 0].tolist():
-        mp = map_.points.get(pid)
-        if mp is None:
-            continue
-        for k in mp.observations:
-            counts[k] = counts.get(k, 0) + 1
+    pts = map_.points
+    # Counter over the chained observation dicts counts in C (the order is fixed by the sort below)
+    counts = Counter(itertools.chain.from_iterable(
+        pts[p].observations for p in frame.point_ids[frame.point_ids >= 0].tolist() if p in pts))
     if not counts:
         return [], None
     ordered = sorted(counts, key=lambda k: (-counts[k], -k))
@@ -238,36 +270,47 @@ def search_local_points(frame: Frame, kfs: list, map_: Map, K, bounds: ImageBoun
     int
         New matches.
     """
-    taken = set(frame.point_ids[frame.point_ids >= 0].tolist())
-    cand = []
-    for kf in kfs:
-        for p in kf.point_ids[kf.point_ids >= 0].tolist():
-            if p not in taken:
-                taken.add(p)
-                cand.append(p)
-    cand = [p for p in cand if p in map_.points]
-    if not cand or frame.T_cam_world is None:
+    if not kfs or frame.T_cam_world is None:
         return 0
-    xyz, desc, normal, dmax, dmin = map_.point_arrays(cand)
+    # the keyframes' points in first-seen order, without the frame's own matches
+    allp = np.concatenate([kf.point_ids for kf in kfs])
+    allp = allp[allp >= 0]
+    _, first = np.unique(allp, return_index=True)
+    ordered = allp[np.sort(first)]
+    ordered = ordered[~np.isin(ordered, frame.point_ids[frame.point_ids >= 0])]
+    pts = map_.points
+    cand = [pts[p] for p in ordered.tolist() if p in pts]
+    if not cand:
+        return 0
+    # frustum test in two stages: in front and inside the image from the positions alone, then the
+    # distance range and viewing angle on those (ORB-SLAM isInFrustum)
+    (xyz,) = gather_points(cand, "xyz")
     T = frame.T_cam_world
     uv, z = project(T, xyz, K)
+    inside = np.flatnonzero((z > 0) & bounds.contains(uv))
+    if len(inside) == 0:
+        return 0
+    sub = [cand[i] for i in inside.tolist()]
+    normal, dmax, dmin = gather_points(sub, "normal", "max_distance", "min_distance")
     center = -T[:3, :3].T @ T[:3, 3]
-    po = xyz - center
+    po = xyz[inside] - center
     dist = np.linalg.norm(po, axis=1)
     view_cos = (po * normal).sum(1) / np.maximum(dist, 1e-12)
-    vis = (z > 0) & bounds.contains(uv) & (dist >= 0.8 * dmin) & (dist <= 1.2 * dmax) & (view_cos >= 0.5)
-    if not vis.any():
+    ok = (dist >= 0.8 * dmin) & (dist <= 1.2 * dmax) & (view_cos >= 0.5)
+    if not ok.any():
         return 0
-    vi = np.flatnonzero(vis)
-    for i in vi.tolist():
-        map_.points[cand[i]].visible += 1
-    lv = map_.predict_levels(dist[vi], dmax[vi])
+    vi = inside[ok]
+    for mp in [sub[i] for i in np.flatnonzero(ok).tolist()]:
+        mp.visible += 1
+    dist, dmax, view_cos = dist[ok], dmax[ok], view_cos[ok]
+    (desc_vi,) = gather_points([cand[i] for i in vi.tolist()], "descriptor")
+    lv = map_.predict_levels(dist, dmax)
     f = frame.features
-    r = np.where(view_cos[vi] > 0.998, 2.5, 4.0) * th * f.scale_factor ** lv
+    r = np.where(view_cos > 0.998, 2.5, 4.0) * th * f.scale_factor ** lv
     taken_kp = frame.point_ids >= 0
-    q, c = search_by_projection(uv[vi], desc[vi], lv, f.uv_un, f.descriptors, f.levels, r, tree=frame.tree,
+    q, c = search_by_projection(uv[vi], desc_vi, lv, f.uv_un, f.descriptors, f.levels, r, tree=frame.tree,
                                 max_dist=TH_HIGH, ratio=0.8, level_window=(-1, 0), frame_taken=taken_kp)
-    frame.point_ids[c] = np.asarray(cand, np.int64)[vi][q]
+    frame.point_ids[c] = np.fromiter((cand[i].id for i in vi[q].tolist()), np.int64, len(q))
     return int(len(q))
 
 

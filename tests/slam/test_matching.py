@@ -80,3 +80,17 @@ def test_search_for_triangulation_respects_epipolar_line():
     free0[a[:50]] = False
     a2, _ = search_for_triangulation(f0, f1, free0, free1, F21)
     assert not np.isin(a[:50], a2).any()
+
+
+@settings(max_examples=50, deadline=None)
+@given(st.integers(0, 2**31 - 1), st.integers(0, 400), st.booleans())
+def test_order_by_equals_lexsort(seed, n, integer):
+    """The packed-key sort of (query, Hamming distance) is lexsort's order, ties included."""
+    from geoexplore.slam.matching import _order_by
+
+    rng = np.random.default_rng(seed)
+    q = rng.integers(0, 50, n)
+    d = rng.integers(0, 257, n).astype(np.float64)
+    if not integer:
+        d = d + rng.random(n) * 0.5  # not Hamming distances: falls back to lexsort
+    assert np.array_equal(_order_by(q, d), np.lexsort((d, q)))

@@ -111,3 +111,17 @@ def test_keyframe_decision(world):
     assert not need_new_keyframe(fr, kfs[1], m, n_ref, 5, cfg)  # still tracking everything
     assert not need_new_keyframe(fr, kfs[1], m, 10, 5, cfg)  # too few inliers for a keyframe
     assert not need_new_keyframe(fr, kfs[1], m, int(0.5 * n_ref), 0, cfg)  # rate rule
+
+
+def test_gather_points_equals_map_point_arrays(world):
+    """The staged gather used by the projection searches returns the map's own arrays."""
+    from geoexplore.slam.tracking import gather_points
+
+    _scene, m, _kfs, _obs, _last = world
+    ids = sorted(m.points)[::3]
+    xyz, desc, normal, dmax, dmin = m.point_arrays(ids)
+    got = gather_points([m.points[i] for i in ids], "xyz", "descriptor", "normal", "max_distance", "min_distance")
+    for a, b in zip(got, (xyz, desc, normal, dmax, dmin)):
+        assert a.dtype == b.dtype and np.array_equal(a, b)
+    empty = gather_points([], "xyz", "descriptor", "max_distance")
+    assert [e.shape for e in empty] == [(0, 3), (0, 32), (0,)]
