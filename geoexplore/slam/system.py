@@ -109,8 +109,10 @@ class Slam:
         self._init_time_s = None
         self._t_first = None
         self.loops = 0
+        self.merges = 0
         self._map_db = None  # keyframe database of a loaded map, for relocalisation without a loop closer
         self._start_map()
+        self.atlas = self._make_atlas() if config.loop_closing and not config.localization_only else None
         if map is not None:
             self._adopt_map(map)
 
@@ -212,6 +214,67 @@ class Slam:
         if getattr(self, "_vocabulary", None) is None:
             self._vocabulary = Vocabulary.load()
         return LoopCloser(m, self.K, vocabulary=self._vocabulary, parent_of=lambda k: self._kf_parent.get(k))
+
+    def _make_atlas(self):
+        """ORB-SLAM3's Atlas for the retired maps (needs the BoW vocabulary), or None."""
+        try:
+            from geoexplore.slam.atlas import Atlas
+            from geoexplore.slam.bow import Vocabulary
+        except ImportError as exc:
+            log.warning("map merging unavailable: %s", exc)
+            return None
+        if getattr(self, "_vocabulary", None) is None:
+            self._vocabulary = Vocabulary.load()
+        return Atlas(self.K, self._vocabulary)
+
+    def _try_merge(self, kf, frame, timer) -> bool:
+        """Merge the active map with a retired one that sees the same place as keyframe ``kf``."""
+        if self.atlas is None or len(self.atlas) == 0 or kf.id not in self.map.keyframes:
+            return False
+        from geoexplore.slam.atlas import spanning_parents, transform_pose, transform_records
+        from geoexplore.slam.map_io import database_for_map
+
+        with timer("loop_closing"):
+            cand = self.atlas.detect(kf, self.map)
+            if not cand:
+                return False
+            other = self.atlas.maps[cand.map_index]
+            other_id = next(i for i, m in enumerate(self.maps) if m is other)
+            res = self.atlas.merge(self.map, cand)
+            if not res:
+                log.info("keyframe %d: merge with map %d failed: %s", kf.id, other_id, res.reason)
+                return False
+            src, tgt = (self.map_id, other_id) if res.source_is_active else (other_id, self.map_id)
+            self._records = transform_records(self._records, src, tgt, res)
+            self.maps[src] = res.map
+            if res.source_is_active:  # the tracking state moves with the active map into the merged frame
+                S = res.S_target_source
+                for fr in (frame, self._last):  # the frame being tracked and the previous one
+                    if fr is not None and fr.T_cam_world is not None:
+                        fr.T_cam_world = transform_pose(fr.T_cam_world, S)
+                        fr.point_ids = np.array([res.point_ids.get(int(p), -1) for p in fr.point_ids.tolist()],
+                                                np.int64)
+                self._ref_kf = res.map.keyframes.get(res.kf_ids.get(self._ref_kf.id, -1)) if self._ref_kf else None
+                self.map, self.map_id = res.map, tgt
+                self.mapper = LocalMapper(res.map, self.K, self.config.mapping, self.config.local_ba)
+                self.loop_closer = self._make_loop_closer(res.map)
+                if self.loop_closer is not None:
+                    self.loop_closer.database = database_for_map(res.map, self._vocabulary)
+                self._kf_parent, self._kf_rel, self._kf_cache = {}, {}, {}
+            elif self.loop_closer is not None:
+                for new in res.kf_ids.values():
+                    if new in self.map.keyframes:
+                        self.loop_closer.database.add_descriptors(new, self.map.keyframes[new].features.descriptors)
+            for k, p in spanning_parents(self.map).items():
+                self._kf_parent.setdefault(k, p)
+            for k in self.map.keyframes:
+                self._kf_parent.setdefault(k, k)
+            self._velocity = None
+            self._cache_keyframes()
+        self.merges += 1
+        log.info("keyframe %d: merged map %d into map %d (scale %.3f, %d fused)", kf.id, src, tgt,
+                 res.S_target_source.s, res.n_fused)
+        return True
 
     def _close_loops(self, kf, timer) -> bool:
         """Run the loop closer on a new keyframe (it also indexes the keyframe for relocalisation)."""
@@ -355,6 +418,9 @@ class Slam:
             is_kf = kf is not None
             if kf is not None and kf.id in self.map.keyframes:
                 loop = self._close_loops(kf, timer)
+                if not loop and self._try_merge(kf, frame, timer):
+                    kf = self.map.keyframes.get(self._ref_kf.id, kf) if self._ref_kf is not None else kf
+                    loop = True
                 # the frame is the keyframe: take its pose after local BA (and loop correction)
                 frame.T_cam_world = self.map.keyframes[kf.id].T_cam_world.copy()
                 if loop:
@@ -386,6 +452,8 @@ class Slam:
         if self._frame_index - self._lost_since > self.config.tracking.max_frames_between_kf * 3:
             log.info("frame %d: relocalisation failed for %d frames; starting a new map", self._frame_index,
                      self._frame_index - self._lost_since)
+            if self.atlas is not None and self.map.keyframes:
+                self.atlas.add(self.map, self.loop_closer.database if self.loop_closer is not None else None)
             self._start_map()
         result = TrackResult("lost", None, 0, False, timestamp, self.map_id)
         self._records.append((timestamp, "lost", self.map_id, -1, None))
@@ -631,6 +699,7 @@ class Slam:
             "map_points": len(m.points),
             "loops": self.loops,
             "maps": len(self.maps),
+            "merges": self.merges,
             "init_time_s": self._init_time_s,
             "init_frame": init_i,
             "fps_excl_init": (len(after) / (ms / 1e3)) if ms > 0 else None,
