@@ -1,19 +1,23 @@
 """Exploration benchmark: oracle coverage per world, realtime factor, ``gain`` vs ``nearest`` time to 90 %.
 
 Run: python benchmarks/bench_explore.py [--worlds room testworld] [--seeds 0 1 2] [--max-time room=150 ...]
-     [--policies gain nearest] [--json out.json]
+     [--policies gain nearest] [--jobs 2] [--json out.json]
 
 Every (world, seed) runs with each policy on the same world and seed in oracle mode (the planner
 judged alone). Prints one Markdown table per world and a summary with the ratio
-t90(nearest) / t90(gain) (FUEL reports 4-6x over classic frontier exploration). The machine is
-shared while this runs, so wall-clock figures (realtime factor) are pessimistic.
+t90(nearest) / t90(gain) (FUEL reports 4-6x over classic frontier exploration), per seed, their
+median, and the ratio of the median t90s. The simulated-time figures (coverage, t90) do not
+depend on the machine or on ``--jobs`` (every run is deterministic by seed); the wall-clock ones
+(realtime factor, replan ms) do, and the machine is shared while this runs.
 """
 
 import argparse
 import json
+import os
 import statistics
 import sys
 import time
+from concurrent.futures import ProcessPoolExecutor
 
 from _machine import machine_line
 
@@ -25,6 +29,7 @@ def machine() -> str:
 
 
 def run_one(world, policy, seed, max_time):
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
     from geoexplore.explore import ExploreConfig, run_exploration
 
     t0 = time.perf_counter()
@@ -32,7 +37,8 @@ def run_one(world, policy, seed, max_time):
     d = rep.data
     return {"world": world, "policy": policy, "seed": seed, "coverage": d["coverage"],
             "surface_coverage": d["surface_coverage"], "collisions": d["collisions"],
-            "t90": d["time_to_coverage_s"]["0.9"], "t95": d["time_to_coverage_s"]["0.95"],
+            "t50": d["time_to_coverage_s"].get("0.5"), "t90": d["time_to_coverage_s"]["0.9"],
+            "t95": d["time_to_coverage_s"]["0.95"],
             "sim_time_s": d["sim_time_s"], "wall_s": time.perf_counter() - t0, "rtf": d["realtime_factor"],
             "path_length_m": d["path_length_m"], "terminated": d["terminated"], "replan_ms": d["replan_ms_median"]}
 
@@ -47,20 +53,31 @@ def main(argv=None) -> int:
     ap.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     ap.add_argument("--policies", nargs="+", default=["gain", "nearest"])
     ap.add_argument("--max-time", nargs="*", default=[], help="WORLD=SECONDS overrides")
+    ap.add_argument("--jobs", type=int, default=1, help="runs in parallel (processes); results do not change")
     ap.add_argument("--json", default=None, help="also write the rows as JSON")
     args = ap.parse_args(argv)
     limits = dict(DEFAULT_MAX_TIME)
     for kv in args.max_time:
         k, v = kv.split("=")
         limits[k] = float(v)
-    rows = []
-    for world in args.worlds:
-        for seed in args.seeds:
-            for policy in args.policies:
-                r = run_one(world, policy, seed, limits.get(world, 300.0))
-                rows.append(r)
-                print(f"# {world} {policy} seed {seed}: coverage {r['coverage']:.3f}, t90 {fmt(r['t90'])} s, "
-                      f"collisions {r['collisions']}, rtf {fmt(r['rtf'], '.2f')}", file=sys.stderr, flush=True)
+    jobs = [(w, p, s, limits.get(w, 300.0)) for w in args.worlds for s in args.seeds for p in args.policies]
+
+    def note(r):
+        print(f"# {r['world']} {r['policy']} seed {r['seed']}: coverage {r['coverage']:.3f}, t90 {fmt(r['t90'])} s, "
+              f"collisions {r['collisions']}, rtf {fmt(r['rtf'], '.2f')}", file=sys.stderr, flush=True)
+
+    if args.jobs > 1:
+        with ProcessPoolExecutor(max_workers=args.jobs) as pool:
+            futures = [pool.submit(run_one, *j) for j in jobs]
+            rows = []
+            for f in futures:  # in job order: the tables do not depend on which run ended first
+                rows.append(f.result())
+                note(rows[-1])
+    else:
+        rows = []
+        for j in jobs:
+            rows.append(run_one(*j))
+            note(rows[-1])
     print(f"Machine: {machine()} (shared with other jobs while measuring: wall-clock figures are pessimistic)\n")
     for world in args.worlds:
         print(f"### {world} (oracle mode, max {limits.get(world, 300.0):g} sim s)\n")
@@ -79,7 +96,7 @@ def main(argv=None) -> int:
         print("| world | seed | t90 gain [s] | t90 nearest [s] | nearest / gain |")
         print("|---|---|---|---|---|")
         for world in args.worlds:
-            ratios = []
+            ratios, tg, tn_all = [], [], []
             for seed in args.seeds:
                 g = next(r for r in rows if r["world"] == world and r["seed"] == seed and r["policy"] == "gain")
                 n = next(r for r in rows if r["world"] == world and r["seed"] == seed and r["policy"] == "nearest")
@@ -87,10 +104,14 @@ def main(argv=None) -> int:
                 ratio = tn / g["t90"] if g["t90"] else None
                 if ratio is not None:
                     ratios.append(ratio)
+                    tg.append(g["t90"])
+                    tn_all.append(tn)
                 mark = "" if n["t90"] is not None else " (nearest never reached 90 %: >=)"
                 print(f"| {world} | {seed} | {fmt(g['t90'])} | {fmt(n['t90'])} | {fmt(ratio, '.2f')}{mark} |")
             if ratios:
-                print(f"| {world} | median | | | {statistics.median(ratios):.2f} |")
+                print(f"| {world} | median | {statistics.median(tg):.1f} | {statistics.median(tn_all):.1f} "
+                      f"| {statistics.median(ratios):.2f} (median t90 ratio "
+                      f"{statistics.median(tn_all) / statistics.median(tg):.2f}) |")
         print()
     if args.json:
         with open(args.json, "w") as fh:

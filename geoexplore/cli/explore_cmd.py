@@ -2,9 +2,11 @@
 
 import sys
 
-#: Default --max-time per mode, simulated seconds: slam runs the Python ORB SLAM on every frame (a few
-#: frames per wall second on 2 cores), so its default keeps the plain ``geoexplore explore`` to minutes.
-DEFAULT_MAX_TIME = {"slam": 80.0, "oracle": 240.0}
+#: Default --max-time per mode, simulated seconds: slam runs the Python ORB SLAM on every frame (about 10-15
+#: frames per wall second on 2 cores), so its default keeps the plain ``geoexplore explore`` to a few minutes.
+#: 100 s: the room is 83-86 % covered by then on seeds 0 and 1 (docs/benchmarks/explore.md); longer slam runs
+#: cover more but meet the thin ladder, which the sparse map barely sees, more often.
+DEFAULT_MAX_TIME = {"slam": 100.0, "oracle": 240.0}
 
 
 def add_parser(sub):

@@ -42,8 +42,9 @@ class ExploreConfig:
         (testworld's 54,000 m³ Ω: rays one voxel apart at 15 m would be 4x as many at 0.1 m).
     max_range : float or None
         Sensor range for the map: longer rays only clear free space up to here, metres.
-        None = from Ω: a quarter of its larger horizontal side, within [6, 15] m (6 m in the
-        room and the maze, 15 m in testworld's 60 m Ω).
+        None = from Ω: a quarter of its larger horizontal side, within [6, 15] m in oracle mode
+        (6 m in the room and the maze, 15 m in testworld's 60 m Ω) and within [8, 15] m in slam
+        mode (8 m in the room and the maze: the keyframe points of the far walls count).
     oracle_scan_rate_hz : float
         Oracle mode: depth scans per simulated second.
     oracle_stride_px : int or None
@@ -64,6 +65,11 @@ class ExploreConfig:
     renderer : {"auto", "gl", "ray"}
     init_speed : float
         slam mode: speed of the scripted initialisation manoeuvre, m/s.
+    scale_flight_m : float
+        Real-life mode: length of the forward flight after take-off that gives the monocular
+        scale (:func:`~geoexplore.mapping.dead_reckoning.scale_from_initial_flight`), metres.
+        Exploration starts after it; ``scale_from_initial_flight`` needs a 0.3 m RMS spread of
+        the dead-reckoned positions, i.e. at least about 1.05 m of straight flight.
     look_around_rate : float
         Oracle mode: yaw rate while no plan exists (turning in place costs SLAM its track, so
         slam mode only drifts forward slowly instead), rad/s.
@@ -93,6 +99,7 @@ class ExploreConfig:
     surface_samples: int = 20_000
     renderer: str = "auto"
     init_speed: float = 0.3
+    scale_flight_m: float = 1.2
     look_around_rate: float = 0.5
     keep_trajectory_every: int = 1
     drone: object = None
@@ -113,7 +120,7 @@ class ExploreConfig:
             raise ExploreError(f"seed must be an integer >= 0, got {self.seed!r}")
         for name in ("max_time_s", "frame_rate_hz", "alignment_rate_hz",
                      "oracle_scan_rate_hz", "replan_period_s", "coverage_period_s", "stuck_after_s",
-                     "no_init_after_s", "init_speed"):
+                     "no_init_after_s", "init_speed", "scale_flight_m"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ExploreError(f"{name} must be a finite number > 0, got {v!r}")
@@ -153,12 +160,15 @@ class ExploreConfig:
         if self.max_range is not None:
             return float(self.max_range)
         side = float(max(omega.size[0], omega.size[1]))
-        return float(min(15.0, max(6.0, 0.25 * side)))
+        # slam mode: keyframe points and free rays out to 8 m at least (the room's far walls; measured +3 %
+        # coverage over 6 m on the same trajectory); the oracle's dense grid stays at 6 m indoors
+        lo = 8.0 if self.mode == "slam" else 6.0
+        return float(min(15.0, max(lo, 0.25 * side)))
 
     def as_dict(self) -> dict:
         """The scalar settings (for report.json)."""
         keys = ("world", "mode", "real_life", "policy", "seed", "max_time_s", "frame_rate_hz", "alignment_rate_hz",
                 "resolution", "max_range", "oracle_scan_rate_hz", "oracle_stride_px", "replan_period_s",
                 "coverage_period_s", "stuck_after_s", "no_init_after_s", "coverage_samples", "surface_samples",
-                "renderer")
+                "renderer", "init_speed", "scale_flight_m")
         return {k: getattr(self, k) for k in keys}

@@ -12,10 +12,14 @@ One step is one camera frame on the simulated clock (``1 / frame_rate_hz``):
 5. the path follower turns the path into a velocity command (or the planner's own
    command is sent as is), the drone flies it for one step; the bumper reports contact.
 
-The loop never reads ground truth except in oracle mode's pose and depth, and the
-alignment reference in slam mode without ``real_life``. Coverage against ground truth is
-measured on the side, for the report only. Everything is seeded and single-threaded, so a
-run is a pure function of its configuration (bit for bit, except wall-clock fields).
+The loop's sensors are the camera image, navdata and the bumper. It reads the true pose only
+to render the camera and to log the report's trajectory, plus oracle mode's pose and depth
+and the alignment reference in slam mode without ``real_life`` (tests/explore asserts that
+a real-life run reads it nowhere else). Coverage against ground truth is measured on the
+side, for the report only. With ``real_life`` the drone starts landed below the world's
+start: take-off, the forward flight that gives the scale, then exploration. Everything is
+seeded and single-threaded, so a run is a pure function of its configuration (bit for bit,
+except wall-clock fields).
 """
 
 import logging
@@ -101,7 +105,14 @@ class Explorer:
         self.omega = self.world.omega
         self.camera = self.world_camera()
         self.renderer = make_renderer(self.world, self.camera, backend=cfg.renderer)
-        self.drone = Drone(cfg.drone or DroneConfig(), collision_world_for(self.world), self.world.start_pose)
+        cworld = collision_world_for(self.world)
+        start = self.world.start_pose
+        if cfg.real_life:
+            start = self._landed_below(cworld, start, (cfg.drone or DroneConfig()).body.radius)
+        #: where the run starts (the take-off spot in real-life mode): it defines the world frame, as the
+        #: operator who puts the drone down knows it; dead reckoning starts there
+        self.start_pose = start.copy()
+        self.drone = Drone(cfg.drone or DroneConfig(), cworld, start)
         self.map = OccupancyMap(cfg.resolution_for(self.omega), bounds=self.omega)
         large = cfg.large_world(self.omega)
         self.max_range = cfg.range_for(self.omega)
@@ -123,7 +134,7 @@ class Explorer:
             fol = FollowerConfig(cruise_speed=1.5) if (large and cfg.mode == "oracle") else FollowerConfig()
         self.follower = PathFollower(fol)
         self.reward = RewardTracker()
-        self.dead_reckoning = DeadReckoning(self.world.start_position, use_altitude=False)
+        self.dead_reckoning = DeadReckoning(start[:3, 3], use_altitude=False)
         self.coverage_eval = CoverageEvaluator(self.world, self.map, cfg.coverage_samples, cfg.surface_samples,
                                                cfg.seed)
         if cfg.mode == "oracle":
@@ -144,7 +155,10 @@ class Explorer:
         # --- loop state
         self.step_index = 0
         self.stamp = 0.0
-        self.phase = "init" if self.slam is not None else "explore"
+        # real life starts landed: take off, then the forward flight of the scale initialisation
+        self.phase = ("takeoff" if cfg.real_life else "init") if self.slam is not None else "explore"
+        self._takeoff_sent = False
+        self.takeoff_done_s: float | None = None if cfg.real_life else 0.0
         self.terminated: str | None = None
         self.reason = ""
         self.interrupted = False
@@ -159,14 +173,14 @@ class Explorer:
         self._failed = False
         self._recovering = False  # a back-off or retrace ran since the last replan
         self._last_points = np.zeros((0, 3))
-        self._est = self.world.start_pose.copy() if self.slam is None else None
-        self._last_est = self.world.start_pose.copy()
+        self._est = start.copy() if self.slam is None else None
+        self._last_est = start.copy()
         self._ever_aligned = False
         self._was_colliding = False
         self._was_lost = False
         self._lost_open = False
         self._known = 0
-        self._p_prev = self.drone.position
+        self._p_prev = start[:3, 3].copy()
         # --- counters and logs (bounded: one row per kept step / per coverage period)
         self.path_length = 0.0
         self.collisions = 0
@@ -229,11 +243,12 @@ class Explorer:
             out.append(r.changed_keys)
         return out
 
-    def _bumper_scan(self, T_ctrl, cmd) -> None:
+    def _bumper_scan(self, T_ctrl, cmd, yaw: float) -> None:
         """The bumper is a sensor too: mark the contact as occupied, so the planner does not send the
         drone into the same unseen obstacle again (thin structures such as ladder rungs give SLAM
-        few points). The contact lies one body radius ahead along the commanded motion."""
-        c, s_ = np.cos(self.drone.yaw), np.sin(self.drone.yaw)
+        few points). The contact lies one body radius ahead along the commanded motion (body frame,
+        turned by the navdata heading ``yaw``) from the estimated pose ``T_ctrl``."""
+        c, s_ = np.cos(yaw), np.sin(yaw)
         v = np.array([c * cmd.vx - s_ * cmd.vy, s_ * cmd.vx + c * cmd.vy, cmd.vz])
         n = float(np.linalg.norm(v))
         if n < 1e-6:
@@ -249,6 +264,43 @@ class Explorer:
         for _ in range(3):  # three hits: later rays through it need seven misses to clear it again
             self._insert(Scan(pts, p.copy(), self.stamp))
 
+    # ------------------------------------------------------------------ ground truth
+    # The simulator's true pose is read in these five methods only (a test asserts it for real life):
+    # the camera is rendered there, the report logs it, and two modes use it by definition (oracle: the
+    # pose; slam without real_life: the alignment reference, as the thesis' simulation did).
+    def _render(self):
+        """The camera image at the drone's true pose: the simulated camera's physics, not an input."""
+        return self.renderer.render(self.drone.T_world_body @ T_BODY_CAM)
+
+    def _record_truth(self) -> None:
+        """Log the true body pose for ``trajectory_gt.txt`` and the ATE (report only)."""
+        self._traj_gt.append(self.drone.T_world_body)
+
+    def _record_path(self) -> None:
+        """Add the true step length to ``path_length_m`` (report only)."""
+        p = self.drone.position
+        self.path_length += float(np.linalg.norm(p - self._p_prev))
+        self._p_prev = p
+
+    def _oracle_pose(self) -> np.ndarray:
+        """Oracle mode's pose: the true one, by definition."""
+        return self.drone.T_world_body
+
+    def _slam_reference(self, nav, p_dr) -> np.ndarray:
+        """The alignment reference: the dead-reckoned camera position (real life) or the true one."""
+        if self.config.real_life:
+            return (_level(p_dr, nav.yaw) @ T_BODY_CAM)[:3, 3]
+        return (self.drone.T_world_body @ T_BODY_CAM)[:3, 3]
+
+    def _landed_below(self, cworld, T_start, radius: float) -> np.ndarray:
+        """Simulation setup for real life: the drone rests on the surface below the world's start."""
+        h = cworld.height_above(T_start[:3, 3])
+        if not math.isfinite(h):
+            raise ExploreError(f"world {self.world.name!r}: no ground below the start to take off from")
+        T = T_start.copy()
+        T[2, 3] = T_start[2, 3] - h + radius + 1e-3  # resting on the surface (1 mm clear of contact)
+        return T
+
     def measure_coverage(self) -> float:
         """Coverage of the current map against ground truth (report only)."""
         return self.coverage_eval.coverage(self.map)
@@ -263,7 +315,10 @@ class Explorer:
         dt = cfg.dt
         t = self.step_index * dt
         self.stamp = t
-        T_true = self.drone.T_world_body
+        kept = self.step_index % cfg.keep_trajectory_every == 0
+        if kept:
+            self._record_truth()
+        # the loop's sensors: navdata, the bumper (/colliding) and the camera image
         nav = self.drone.navdata()
         p_dr = self.dead_reckoning.update(nav)
         colliding = self.drone.colliding
@@ -271,12 +326,13 @@ class Explorer:
         # --- perception
         tracking = "ok"
         if self.oracle is not None:
+            T_true = self._oracle_pose()
             self._est = T_true
             if self.oracle.due(t):
-                frame = self.renderer.render(T_true @ T_BODY_CAM)
+                frame = self._render()
                 self._insert(self.oracle.scan(t, frame.depth, T_true @ T_BODY_CAM))
         else:
-            tracking = self._slam_step(t, T_true, nav, p_dr)
+            tracking = self._slam_step(t, nav, p_dr)
         if self._est is not None:
             self._last_est = self._est
         # the pose the controller flies by: the estimate, else dead reckoning from the last estimate
@@ -288,7 +344,9 @@ class Explorer:
         from geoexplore.planning.snapshot import TrackingStatus
 
         status = {"ok": TrackingStatus.OK, "lost": TrackingStatus.LOST}.get(tracking, TrackingStatus.NOT_INITIALIZED)
-        if self.phase == "init":
+        if self.phase == "takeoff":
+            cmd = self._takeoff_command(t, nav)
+        elif self.phase == "init":
             cmd = self._init_command(t)
             if colliding:
                 cmd = self.follower.command(t, T_ctrl, True, TrackingStatus.OK)
@@ -319,14 +377,12 @@ class Explorer:
 
         # --- fly
         self.drone.step(cmd, dt)
-        p = self.drone.position
-        self.path_length += float(np.linalg.norm(p - self._p_prev))
-        self._p_prev = p
+        self._record_path()
         now_colliding = self.drone.colliding
         if now_colliding and not self._was_colliding:  # an event: the rising edge of /colliding
             self.collisions += 1
-            log.info("t=%.2f: collision at %s", t, np.round(p, 2).tolist())
-            self._bumper_scan(T_ctrl, cmd)
+            log.info("t=%.2f: collision at %s (estimate)", t, np.round(T_ctrl[:3, 3], 2).tolist())
+            self._bumper_scan(T_ctrl, cmd, nav.yaw)
         self._was_colliding = now_colliding
 
         # --- bookkeeping: reward, trajectories, coverage, termination
@@ -334,9 +390,8 @@ class Explorer:
         lost = tracking == "lost"
         self.reward.step(max(0, known - self._known), lost, now_colliding)
         self._known = known
-        if self.step_index % cfg.keep_trajectory_every == 0:
+        if kept:
             self._traj_t.append(t)
-            self._traj_gt.append(T_true)
             self._traj_est.append(None if self._est is None else self._est)
         self.step_index += 1
         self.stamp = self.step_index * dt
@@ -372,14 +427,10 @@ class Explorer:
         return self._init_command(self.stamp)
 
     # ------------------------------------------------------------------ slam
-    def _slam_step(self, t, T_true, nav, p_dr) -> str:
+    def _slam_step(self, t, nav, p_dr) -> str:
         cfg = self.config
-        frame = self.renderer.render(T_true @ T_BODY_CAM)
-        if cfg.real_life:
-            ref = (_level(p_dr, nav.yaw) @ T_BODY_CAM)[:3, 3]
-        else:
-            ref = (T_true @ T_BODY_CAM)[:3, 3]
-        out = self.slam.track(t, frame.grey, ref, nav.yaw)
+        frame = self._render()
+        out = self.slam.track(t, frame.grey, self._slam_reference(nav, p_dr), nav.yaw)
         for scan in out.scans:
             self._insert(scan)
         self._est = out.T_world_body
@@ -387,7 +438,7 @@ class Explorer:
         if out.map_changed and self._ever_aligned:
             self.phase, self._init_started = "init", t
             self.follower.clear()
-        if self._est is not None and self.phase == "init":
+        if self._est is not None and self.phase == "init" and t - self._init_started >= self._scale_flight_s():
             self.phase = "explore"
             self._ever_aligned = True
             self._next_replan = t
@@ -408,6 +459,29 @@ class Explorer:
             self.tracking_recovered_events += 1
         return "ok" if tracked else "not_initialized"
 
+    def _takeoff_command(self, t, nav):
+        """Real life: send take-off while landed, wait (commands are ignored) until navdata reports
+        the drone airborne, then start the initialisation flight (the thesis' protocol)."""
+        from geoexplore.messages import DroneState, VelocityCommand
+
+        if nav.state is DroneState.LANDED and not self._takeoff_sent:
+            self.drone.takeoff()
+            self._takeoff_sent = True
+            log.info("t=%.2f: take-off", t)
+        elif nav.state in (DroneState.HOVERING, DroneState.FLYING):
+            self.phase, self._init_started = "init", t
+            self.takeoff_done_s = t
+            self.slam.start_scale_flight()
+            log.info("t=%.2f: airborne at %.2f m (navdata); forward flight for the scale", t, nav.altitude_m)
+        return VelocityCommand()
+
+    def _scale_flight_s(self) -> float:
+        """Duration of the real-life forward flight after take-off (0 otherwise, or after a new SLAM map,
+        when the alignment has the navdata track of the square to work with), s."""
+        if not self.config.real_life or self._ever_aligned:
+            return 0.0
+        return self.config.scale_flight_m / self.config.init_speed
+
     def _init_command(self, t):
         """Scripted initialisation flight: translation with parallax, then a closed square.
 
@@ -419,7 +493,11 @@ class Explorer:
 
         v = self.config.init_speed
         side = 2.0  # seconds per leg
-        k = int(((t - self._init_started) // side) % 6)
+        dt0 = t - self._init_started
+        fwd = self._scale_flight_s()
+        if dt0 < fwd:
+            return VelocityCommand(vx=v)
+        k = int(((dt0 - fwd) // side) % 6)
         legs = [(v, 0.0), (0.0, v), (-v, 0.0), (0.0, -v), (v, 0.0), (-v, 0.0)]
         vx, vy = legs[k]
         return VelocityCommand(vx=vx, vy=vy)

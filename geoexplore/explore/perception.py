@@ -19,6 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from geoexplore.errors import ExploreError
 from geoexplore.explore.oracle import Scan
 from geoexplore.geometry import Sim3, invert
 from geoexplore.geometry.transforms import T_BODY_CAM, yaw_matrix
@@ -86,13 +87,15 @@ class SlamPerception:
         self._map_id = 0
         self._pending_kf: list[int] = []
         self._inserted_kf: set = set()
-        self._init_slam: list = []  # (stamp, slam centre) during the scale-init flight (real life)
+        self._init_slam: list = []  # slam centres during the scale-init flight (real life)
+        self._scale_flight = False  # real life: the loop said the drone is airborne (pairs for the scale)
         self._init_ref: list = []
         self._first_kf_ref = None  # (ref position, yaw) at the first keyframe (real life)
         self.n_nan = 0
         self.n_outside = 0
         self.n_keyframes = 0
         self.last_alignment = None
+        self.scale_init = None  # real life: the ScaleEstimate of the forward flight, once made
         self.alignment_log: list = []  # (stamp, s, residual) of published estimates
 
     @property
@@ -119,7 +122,7 @@ class SlamPerception:
             # pairs at the alignment rate: the window of 50 then spans 5 s of flight, as in the thesis
             c = res.T_world_cam[:3, 3]
             self.align.add_slam(stamp, c)
-            if self.real_life and self._sim3 is None:
+            if self.real_life and self._sim3 is None and self._scale_flight:
                 self._init_slam.append(c.copy())
                 self._init_ref.append(np.asarray(ref_position, float).copy())
         if res.is_keyframe:
@@ -139,15 +142,25 @@ class SlamPerception:
         scans = self._flush(stamp) if self._sim3 is not None else ()
         return SlamFrameResult(res.state, T, scans, changed)
 
+    def start_scale_flight(self) -> None:
+        """Real life: the drone is airborne; the pairs from now on (the forward flight) give the scale."""
+        self._scale_flight = True
+        self._init_slam.clear()
+        self._init_ref.clear()
+
     def _estimate(self) -> None:
+        if self.real_life and self._sim3 is None:
+            # the thesis' protocol: the scale from the forward flight after take-off; Umeyama against the
+            # dead-reckoned track only refines it (or stands in if no scale came within 5 s of tracking)
+            if self._first_kf_ref is not None and len(self._init_slam) >= 10:
+                self._scale_init()
+            if self._sim3 is not None or len(self._init_slam) < 50:
+                return
         est = self.align.estimate()
         self.last_alignment = est
         if est:
             self._sim3 = est.sim3
             self.alignment_log.append((est.stamp, est.s, est.residual_rmse))
-            return
-        if self.real_life and self._sim3 is None and self._first_kf_ref is not None and len(self._init_slam) >= 10:
-            self._scale_init()
 
     def _scale_init(self) -> None:
         """The thesis' protocol: scale from the forward flight, pose of the first keyframe from navdata."""
@@ -166,6 +179,7 @@ class SlamPerception:
         R = R_wc @ R_slam_cam.T
         t = p_ref - sc.scale * R @ kf.center
         self._sim3 = Sim3(sc.scale, R, t)
+        self.scale_init = sc
         self.alignment_log.append((float(kf.timestamp), sc.scale, float("nan")))
         log.info("real-life scale init: s = %.4f from %d pairs", sc.scale, sc.n_pairs)
 
@@ -193,15 +207,17 @@ class SlamPerception:
                 T_wc = self._sim3.apply_pose(kf.T_world_cam)
                 free = free_space_rays(cp.points, T_wc, self.camera)
                 if len(free):
-                    free = free[np.linalg.norm(free - c, axis=1) <= self.max_range]
+                    # longer rays clear up to the range (OctoMap's rule for points beyond it)
+                    L = np.linalg.norm(free - c, axis=1)
+                    free = c + (free - c) * np.minimum(1.0, self.max_range / np.maximum(L, 1e-9))[:, None]
             out.append(Scan(np.array(pts), c, float(kf.timestamp), cp.n_nan, cp.n_outside, free))
         self._pending_kf.clear()
         return tuple(out)
 
 
 def free_space_rays(points_world: np.ndarray, T_world_cam: np.ndarray, camera, stride: int = 8,
-                    max_depth_ratio: float = 1.25, shrink: float = 0.85, margin: float = 0.2,
-                    max_edge_px: float = 120.0) -> np.ndarray:
+                    max_depth_ratio: float = 1.25, shrink: float = 0.95, margin: float = 0.15,
+                    max_edge_px: float = 120.0, bridge_shrink: float = 0.9) -> np.ndarray:
     """Free-space end points between a keyframe's sparse map points (no ground truth involved).
 
     The keyframe's points are projected into its image and triangulated (Delaunay); inside
@@ -233,7 +249,9 @@ def free_space_rays(points_world: np.ndarray, T_world_cam: np.ndarray, camera, s
     """
     from scipy.spatial import Delaunay, QhullError
 
-    P = np.asarray(points_world, dtype=np.float64).reshape(-1, 3)
+    P = np.asarray(points_world, dtype=np.float64)
+    if P.ndim != 2 or P.shape[1] != 3:
+        raise ExploreError(f"points_world must be (n, 3), got {P.shape}")
     if len(P) < 4:
         return np.zeros((0, 3))
     T_cw = invert(T_world_cam)
@@ -250,12 +268,13 @@ def free_space_rays(points_world: np.ndarray, T_world_cam: np.ndarray, camera, s
     s = tri.simplices
     zs = z[s]
     e = np.max(np.linalg.norm(uv[s] - uv[np.roll(s, 1, axis=1)], axis=2), axis=1)
-    good = (zs.max(axis=1) <= max_depth_ratio * zs.min(axis=1)) & (e <= max_edge_px)
+    small = e <= max_edge_px
+    good = (zs.max(axis=1) <= max_depth_ratio * zs.min(axis=1)) & small
     gu, gv = np.meshgrid(np.arange(stride // 2, camera.width, stride), np.arange(stride // 2, camera.height, stride))
     g = np.stack([gu.ravel(), gv.ravel()], 1).astype(np.float64)
     simplex = tri.find_simplex(g)
     ok = simplex >= 0
-    ok[ok] = good[simplex[ok]]
+    ok[ok] = small[simplex[ok]] if bridge_shrink > 0 else good[simplex[ok]]
     if not ok.any():
         return np.zeros((0, 3))
     g, simplex = g[ok], simplex[ok]
@@ -264,9 +283,16 @@ def free_space_rays(points_world: np.ndarray, T_world_cam: np.ndarray, camera, s
     bary = np.concatenate([b, 1.0 - b.sum(axis=1, keepdims=True)], axis=1)
     inv_z = np.einsum("ij,ij->i", bary, 1.0 / zs[simplex])
     depth = 1.0 / inv_z
+    k = np.full(len(g), shrink)
+    if bridge_shrink > 0:
+        # a triangle with a depth jump may bridge an occlusion edge: only the space in front of its
+        # nearest corner is surely free there
+        bridge = ~good[simplex]
+        depth[bridge] = zs[simplex[bridge]].min(axis=1)
+        k[bridge] = bridge_shrink
     rays = np.stack([(g[:, 0] - camera.cx) / camera.fx, (g[:, 1] - camera.cy) / camera.fy, np.ones(len(g))], 1)
     norm = np.linalg.norm(rays, axis=1)
-    length = shrink * depth * norm - margin
+    length = k * depth * norm - margin
     keep = length > 0.2
     ends_c = rays[keep] / norm[keep, None] * length[keep, None]
     return ends_c @ T_world_cam[:3, :3].T + T_world_cam[:3, 3]

@@ -143,6 +143,11 @@ def summarize(explorer) -> dict:
         data["slam"] = {k: v for k, v in st.items() if k not in ("init_time_s", "fps_excl_init")}
         data["slam"]["keyframe_scans"] = ex.slam.n_keyframes
         data["slam"]["alignment_scale"] = ex.slam.sim3.s if ex.slam.sim3 is not None else None
+        sc = ex.slam.scale_init
+        data["slam"]["scale_init"] = (None if sc is None else
+                                      {"scale": sc.scale, "n_pairs": sc.n_pairs,
+                                       "reference_spread_m": sc.reference_spread})
+        data["slam"]["takeoff_done_s"] = ex.takeoff_done_s
         data["slam_wall"] = {"init_time_s": st.get("init_time_s"), "fps_excl_init": st.get("fps_excl_init")}
     return _clean(data)
 

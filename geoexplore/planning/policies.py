@@ -18,11 +18,15 @@ keep the current path while it stays valid and its frontier exists, otherwise ch
 when RRT* finds no path to a candidate, try the next one):
 
 ``gain``
-    FUEL-style: maximise information gain over the time it costs to get there,
-    ``score = gain / (path_length / v_max + |Δyaw| / yaw_rate_max)`` (Zhou et al. 2021).
-    Candidates are ranked by the optimistic score with the straight-line distance (a lower
-    bound of the path length); RRT* runs in that order and stops as soon as the best planned
-    score beats the next candidate's optimistic score (branch and bound).
+    FUEL's global tour (Zhou et al. 2021): when a new goal is needed, order all frontier clusters
+    worth visiting along the shortest open tour from the drone (:mod:`geoexplore.planning.tour`;
+    one viewpoint each, leg times from distance and yaw changes), refine the viewpoints of the
+    first few clusters jointly, fly to the first one, and keep that target until most of its
+    frontier is gone. A viewpoint's gain is the frontier surface of the unexplored space its
+    camera sees (``gain_model="visible"``). ``PolicyConfig(global_tour=False)`` gives the first
+    release's greedy rule, ``score = gain / (path_length / v_max + |Δyaw| / yaw_rate_max)``,
+    ranked by the optimistic score with the straight-line distance and searched branch and
+    bound with RRT*.
 ``nearest``
     Yamauchi (1997): fly to the nearest frontier (its nearest viewpoint).
 ``random``
@@ -31,6 +35,7 @@ when RRT* finds no path to a candidate, try the next one):
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -46,6 +51,8 @@ from geoexplore.planning.snapshot import Path, PlanFailure, PlannerSnapshot, wra
 log = logging.getLogger(__name__)
 
 PlanResult = Path | VelocityCommand | PlanFailure
+
+_FACE_NEIGHBOURS = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]], dtype=np.int64)
 
 
 @runtime_checkable
@@ -98,9 +105,60 @@ class PolicyConfig:
         more than this factor above the current target's (None: keep the target until it is
         reached, gone or blocked).
     tour_frontiers : int
-        ``gain``: when > 0, order the this many most promising frontiers along a short open tour
-        (greedy + 2-opt, FUEL's global tour in miniature) and fly to the first reachable one of
+        ``gain`` with ``global_tour=False``: when > 0, order the this many most promising
+        frontiers along a short open tour (greedy + 2-opt) and fly to the first reachable one of
         it; 0 ranks by the gain/time ratio alone.
+    global_tour : bool
+        ``gain``: FUEL's global tour (default). Every replan that needs a new goal orders all
+        frontier clusters along the shortest open tour from the drone (one viewpoint each, leg
+        times ``max(distance / v_max, |Δyaw| / yaw_rate_max)``, see
+        :mod:`geoexplore.planning.tour`), refines the viewpoints of its first
+        ``refine_clusters`` clusters, and flies to the first reachable one. False: the greedy
+        gain/time ranking of the first release (``min_time_cost``, ``switch_factor``,
+        ``tour_frontiers`` apply).
+    refine_clusters : int
+        ``gain``: clusters at the head of the tour whose viewpoints are chosen jointly (FUEL's
+        local refinement), >= 1.
+    consistency : float
+        ``gain``: FUEL's motion-consistency weight, seconds per radian between the drone's
+        heading and the direction to the first viewpoint of the tour.
+    travel_heading : bool
+        ``gain``: tour legs cost the time of a drone that turns towards its direction of travel
+        and back to the viewpoint's yaw (what the path follower does), instead of FUEL's
+        ``max(distance / v_max, |Δyaw| / yaw_rate_max)``.
+    tour_yaw_rate : float or None
+        ``gain``: yaw rate of the tour's leg times, rad/s (None: ``yaw_rate_max``). The follower
+        turns slower than its limit at low speed.
+    commit_fraction : float
+        ``gain``: the drone keeps its target cluster while at least this fraction of the cluster's
+        frontier voxels is still there (same id, or clusters within ``frontier_match`` of its
+        centroid); below it the target counts as done and the tour is planned again, so a
+        cluster is neither left half-way nor chased for its last few voxels.
+    min_gain_fraction : float
+        ``gain``: clusters whose best (uncapped) gain is below this fraction of the best
+        cluster's are left out of the tour while bigger ones exist (they stay for later).
+    gain_targets : int
+        The viewpoint gain's sample cap (``ViewpointConfig.max_targets``): a cluster of ``s``
+        frontier voxels above it has its viewpoint gains scaled by ``s / gain_targets`` so that
+        big clusters are not all worth the same (``gain_model="cluster"``).
+    gain_model : {"visible", "cluster"}
+        ``gain``: what a viewpoint is worth. ``visible`` (default): the unknown voxels next to
+        *any* frontier (the surface of the unexplored space) that its camera sees within
+        ``view_range`` with a free line of sight, so a view into a large unexplored region is
+        worth more than one into a nook. ``cluster``: the viewpoint layer's gain on its own
+        cluster, uncapped by ``gain_targets``.
+    visible_targets : int
+        ``visible``: frontier-adjacent unknown voxels sampled as targets at most (evenly in key order).
+    view_range : float or None
+        ``visible``: sensor depth of the gain, metres (None: a quarter of Ω's larger horizontal
+        side within [5, 10] m, which is the viewpoint layer's range the exploration loop uses in
+        the built-in worlds: 5 m in the room, 10 m in testworld).
+    camera : PinholeCamera or None
+        ``visible``: the drone's camera (None: the AR.Drone front camera, mounted as ``T_BODY_CAM``).
+    path_margin : float
+        ``gain`` (tour mode): its collision checker grows the body radius by this much, metres.
+        Its goals sweep along walls and past thin structures (the room's ladder) that the map
+        holds only in part; the margin keeps those paths off them.
     """
 
     collision: CollisionConfig = field(default_factory=CollisionConfig)
@@ -117,6 +175,19 @@ class PolicyConfig:
     min_time_cost: float = 1.0
     switch_factor: float | None = None
     tour_frontiers: int = 0
+    global_tour: bool = True
+    refine_clusters: int = 3
+    consistency: float = 0.0
+    travel_heading: bool = True
+    tour_yaw_rate: float | None = None
+    commit_fraction: float = 0.3
+    min_gain_fraction: float = 0.3
+    gain_targets: int = 64
+    gain_model: str = "visible"
+    visible_targets: int = 3000
+    view_range: float | None = None
+    camera: object | None = None
+    path_margin: float = 0.1
 
     def __post_init__(self):
         if self.seed <= 0:
@@ -125,6 +196,18 @@ class PolicyConfig:
             raise PlanningError("max_candidates and viewpoints_per_frontier must be >= 1")
         if not (self.v_max > 0 and self.yaw_rate_max > 0):
             raise PlanningError("v_max and yaw_rate_max must be > 0")
+        if self.refine_clusters < 1 or self.gain_targets < 1:
+            raise PlanningError("refine_clusters and gain_targets must be >= 1")
+        if not (0.0 <= self.commit_fraction <= 1.0 and 0.0 <= self.min_gain_fraction <= 1.0):
+            raise PlanningError("commit_fraction and min_gain_fraction must be in [0, 1]")
+        if self.gain_model not in ("visible", "cluster"):
+            raise PlanningError(f"gain_model must be 'visible' or 'cluster', got {self.gain_model!r}")
+        if self.path_margin < 0:
+            raise PlanningError(f"path_margin must be >= 0, got {self.path_margin}")
+        if self.visible_targets < 1:
+            raise PlanningError(f"visible_targets must be >= 1, got {self.visible_targets}")
+        if self.consistency < 0:
+            raise PlanningError(f"consistency must be >= 0, got {self.consistency}")
 
 
 @dataclass(frozen=True)
@@ -203,9 +286,13 @@ class FrontierPlanner:
     def bind(self, snapshot: PlannerSnapshot) -> CollisionChecker:
         """The collision checker, created for Ω on first use and synced with the snapshot's map."""
         if self.checker is None or self.checker.omega != snapshot.omega:
-            self.checker = CollisionChecker(snapshot.omega, self.config.collision)
+            self.checker = CollisionChecker(snapshot.omega, self.collision_config())
         version = snapshot.map_version or getattr(snapshot.map, "scan_count", None)
         return self.checker.update(snapshot.map, snapshot.position, map_version=version)
+
+    def collision_config(self) -> CollisionConfig:
+        """The checker's configuration (``PolicyConfig.collision``)."""
+        return self.config.collision
 
     def plan_to(self, checker, start, goal, goal_yaw=None, frontier_id=None) -> Path | PlanFailure:
         """RRT* from ``start`` to ``goal`` with this planner's next seed."""
@@ -368,7 +455,8 @@ def open_tour(start: np.ndarray, points: np.ndarray, cost_scale: float = 1.0) ->
 
 
 class GainPlanner(FrontierPlanner):
-    """FUEL-style information gain per unit of time-to-reach (see the module docstring)."""
+    """FUEL's global tour over the frontier clusters (default), or the greedy gain per time-to-reach
+    of the first release (``global_tour=False``); see the module docstring and docs/planning.md."""
 
     name = "gain"
 
@@ -379,9 +467,24 @@ class GainPlanner(FrontierPlanner):
         # floored: a viewpoint next to the drone must not win on its tiny cost alone (stop-and-go hops)
         return np.maximum(np.asarray(length) / cfg.v_max + dyaw / cfg.yaw_rate_max, cfg.min_time_cost)
 
+    def __init__(self, config: PolicyConfig | None = None):
+        super().__init__(config)
+        self._target_size = 0
+
+    def collision_config(self) -> CollisionConfig:
+        """``PolicyConfig.collision`` with the body radius grown by ``path_margin`` (tour mode)."""
+        c = self.config.collision
+        if not self.config.global_tour or self.config.path_margin <= 0:
+            return c
+        return dataclasses.replace(c, radius=c.radius + self.config.path_margin)
+
     def plan(self, snapshot: PlannerSnapshot) -> PlanResult:
         checker = self.bind(snapshot)
         self._check_reached(snapshot)
+        if self.config.global_tour:
+            if self._still_good(snapshot, checker):
+                return self.current
+            return self._choose_tour(snapshot, checker)
         if not self._still_good(snapshot, checker):
             return self._choose_new(snapshot, checker)
         factor = self.config.switch_factor
@@ -396,6 +499,151 @@ class GainPlanner(FrontierPlanner):
         if float(np.max(self.score(snapshot, cands))) <= factor * current:
             return self.current
         return self._choose_new(snapshot, checker)
+
+    # -------------------------------------------------------------- FUEL's global tour
+    def _frontier_alive(self, snapshot: PlannerSnapshot) -> bool:
+        """Tour mode: the target lives while ``commit_fraction`` of its frontier voxels remain."""
+        if not self.config.global_tour:
+            return super()._frontier_alive(snapshot)
+        fid = self.current.frontier_id
+        if fid is None or any(f.id == fid for f in snapshot.frontiers):
+            return True
+        c = self._target_centroid
+        if c is None:
+            return False
+        left = sum(f.size for f in snapshot.frontiers
+                   if np.linalg.norm(np.asarray(f.centroid) - c) <= self.config.frontier_match)
+        return left > 0 and left >= self.config.commit_fraction * self._target_size
+
+    def candidates(self, snapshot: PlannerSnapshot) -> CandidateSet:
+        """As :meth:`FrontierPlanner.candidates`, with uncapped gains: a viewpoint's gain is scaled
+        by its cluster's size over the viewpoint layer's target sample (``gain_targets``) when the
+        cluster is bigger than that (the layer counts at most that many targets per cluster)."""
+        cs = super().candidates(snapshot)
+        if not len(cs):
+            return cs
+        if self.config.gain_model == "visible":
+            return CandidateSet(cs.frontier_id, cs.centroid, cs.position, cs.yaw, self.visible_gains(snapshot, cs))
+        sizes = {int(f.id): f.size for f in snapshot.frontiers}
+        s = np.array([sizes.get(int(i), 0) for i in cs.frontier_id], dtype=np.float64)
+        return CandidateSet(cs.frontier_id, cs.centroid, cs.position, cs.yaw,
+                            cs.gain * np.maximum(1.0, s / self.config.gain_targets))
+
+    def visible_gains(self, snapshot: PlannerSnapshot, cands: CandidateSet) -> np.ndarray:
+        """(n,) unknown voxels next to any frontier that each candidate viewpoint sees (``gain_model="visible"``).
+
+        The targets are the unknown 6-neighbours inside Ω of every frontier voxel (at most
+        ``visible_targets``, evenly in key order, the count scaled back to all of them); a target
+        counts when it projects into the camera image within ``view_range`` and the ray to it
+        passes free voxels only (the viewpoint layer's kernel).
+        """
+        from geoexplore.geometry import ARDRONE_FRONT
+        from geoexplore.geometry.transforms import T_BODY_CAM
+        from geoexplore.mapping.raycast import view_gains
+
+        view = snapshot.map
+        keys = [np.asarray(f.keys, dtype=np.int64).reshape(-1, 3) for f in snapshot.frontiers]
+        if not keys:
+            return np.zeros(len(cands))
+        K = np.concatenate(keys)
+        nb = np.unique((K[:, None, :] + _FACE_NEIGHBOURS[None]).reshape(-1, 3), axis=0)
+        res = float(view.resolution)
+        P = (nb + 0.5) * res
+        lo, hi = np.asarray(snapshot.omega.lo), np.asarray(snapshot.omega.hi)
+        inside = np.all((P > lo) & (P < hi), axis=1)
+        nb, P = nb[inside], P[inside]
+        P = P[view.state_at_keys(nb) == -1] if len(nb) else P
+        total = len(P)
+        if total == 0:
+            return np.zeros(len(cands))
+        m = self.config.visible_targets
+        if total > m:
+            P = P[np.linspace(0, total - 1, m).round().astype(np.int64)]
+        cam = self.config.camera or ARDRONE_FRONT
+        Tbc = T_BODY_CAM
+        intr = np.array([cam.fx, cam.fy, cam.cx, cam.cy, cam.width, cam.height], dtype=np.float64)
+        n = len(cands)
+        lo_t, hi_t = np.zeros(n, dtype=np.int64), np.full(n, len(P), dtype=np.int64)
+        rng_m = self.config.view_range
+        if rng_m is None:  # the viewpoint layer's range in the built-in worlds: 5 m indoors, 10 m in a 60 m Ω
+            rng_m = float(np.clip(0.25 * max(snapshot.omega.size[0], snapshot.omega.size[1]), 5.0, 10.0))
+        g = view_gains(np.ascontiguousarray(cands.position), np.ascontiguousarray(cands.yaw, dtype=np.float64),
+                       lo_t, hi_t, np.ascontiguousarray(P), np.ascontiguousarray(Tbc[:3, :3]),
+                       np.ascontiguousarray(Tbc[:3, 3]), intr, float(rng_m), res, 1.0 / res, view._kmin,
+                       view._kmax, view._nb, view._tkeys, view._tvals, view._blocks)
+        return g.astype(np.float64) * (total / len(P))
+
+    def tour(self, snapshot: PlannerSnapshot, cands: CandidateSet) -> list[list[int]]:
+        """Clusters in FUEL's tour order, each as candidate rows to try (the refined viewpoint first).
+
+        Returns
+        -------
+        list of lists of int: rows of ``cands``; one inner list per cluster, in visiting order.
+        """
+        from geoexplore.planning.tour import refine_viewpoints, solve_open_tour, tour_costs
+
+        cfg = self.config
+        gain = cands.gain
+        # clusters in the order of their first candidate (deterministic), rows best gain first
+        _, first = np.unique(cands.frontier_id, return_index=True)
+        fids = cands.frontier_id[np.sort(first)]
+        rows = []
+        for f in fids:
+            idx = np.flatnonzero(cands.frontier_id == f)
+            rows.append(idx[np.argsort(-gain[idx], kind="stable")])
+        best = np.array([gain[r[0]] for r in rows])
+        keep = np.flatnonzero(best >= cfg.min_gain_fraction * best.max())
+        rows = [rows[i] for i in keep]
+        rep = np.array([r[0] for r in rows])  # each cluster's best-gain viewpoint stands for it in the tour
+        p0, yaw0 = snapshot.position, snapshot.yaw
+        w = cfg.tour_yaw_rate or cfg.yaw_rate_max
+        D = tour_costs(p0, yaw0, cands.position[rep], cands.yaw[rep], cfg.v_max, w, cfg.consistency,
+                       cfg.travel_heading)
+        order = solve_open_tour(D)
+        head = order[: cfg.refine_clusters]
+        layers = [(cands.position[rows[c]], cands.yaw[rows[c]]) for c in head]
+        end = None
+        if len(order) > len(head):
+            nxt = rep[order[len(head)]]
+            end = (cands.position[nxt], cands.yaw[nxt])
+        pick = refine_viewpoints(p0, yaw0, layers, cfg.v_max, w, end, cfg.consistency, cfg.travel_heading)
+        out = []
+        for k, c in enumerate(order):
+            r = list(rows[c])
+            if k < len(pick):
+                r.insert(0, r.pop(pick[k]))
+            out.append(r)
+        return out
+
+    def _choose_tour(self, snapshot: PlannerSnapshot, checker: CollisionChecker) -> PlanResult:
+        """The first reachable viewpoint along the tour (at most two per cluster, ``max_candidates`` RRT* runs)."""
+        self.current = None
+        cands = self.candidates(snapshot)
+        if len(cands) == 0:
+            return PlanFailure("no frontier left" if not snapshot.frontiers else "no frontier viewpoint left")
+        clusters = self.tour(snapshot, cands)
+        gain = cands.gain
+        sizes = {int(f.id): f.size for f in snapshot.frontiers}
+        tried, last = 0, None
+        for k, rows in enumerate(clusters):
+            for i in rows[:2]:
+                if tried >= self.config.max_candidates:
+                    break
+                tried += 1
+                fid = int(cands.frontier_id[i])
+                path = self.plan_to(checker, snapshot.position, cands.position[i], float(cands.yaw[i]), fid)
+                if not path:
+                    last = path
+                    continue
+                self._target_centroid = cands.centroid[i]
+                self._target_size = sizes.get(fid, 0)
+                t = float(self._time_cost(snapshot, path.length, cands.yaw[i]))
+                self.current = Path(path.waypoints, path.yaws, fid,
+                                    info={**path.info, "gain": float(gain[i]), "score": float(gain[i]) / t,
+                                          "tour_rank": k, "tour_clusters": len(clusters)})
+                return self.current
+        return PlanFailure(f"no reachable frontier: {tried} viewpoints along the tour tried"
+                           + (f", last: {last.reason}" if last is not None else ""))
 
     def score(self, snapshot, cands):
         # optimistic: the straight-line distance is a lower bound of the path length

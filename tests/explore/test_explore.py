@@ -208,7 +208,90 @@ def test_real_life_mode_uses_no_ground_truth_and_still_aligns():
 def test_a_collision_marks_the_contact_in_the_map(room):
     ex = Explorer(ExploreConfig(world="room", mode="oracle", max_time_s=1.0), world=room)
     T = ex.drone.T_world_body
-    ex._bumper_scan(T, VelocityCommand(vx=0.5))  # the start faces +x: the contact is 0.3 m ahead
+    ex._bumper_scan(T, VelocityCommand(vx=0.5), 0.0)  # the start faces +x: the contact is 0.3 m ahead
     contact = T[:3, 3] + np.array([0.25 + 0.05, 0.0, 0.0])
     assert ex.map.state_at(contact[None])[0] == 1
     assert ex.map.log_odds_at(contact[None])[0] > 2.0  # three hits: a few rays through it do not clear it
+
+
+def test_real_life_starts_landed_and_takes_off(room):
+    from geoexplore.messages import DroneState
+
+    ex = Explorer(ExploreConfig(world="room", mode="slam", real_life=True, max_time_s=2.0), world=room)
+    assert ex.drone.state is DroneState.LANDED
+    assert ex.drone.altitude() < 0.01  # on the floor below the world's start
+    assert np.allclose(ex.drone.position[:2], room.start_position[:2])
+    assert ex.phase == "takeoff"
+    for _ in range(4):
+        ex.step()
+    assert ex.drone.state is DroneState.TAKING_OFF and ex.phase == "takeoff"
+    assert ex.dead_reckoning.position[2] > ex.start_pose[2, 3]  # navdata reports the climb
+
+
+#: Drone attributes that are ground truth (navdata, the bumper and the altimeter are the sensors).
+_TRUTH = ("T_world_body", "position", "yaw", "velocity_world", "velocity_body", "pose")
+#: The loop's only readers of the true pose in real-life mode: the camera's rendering and the report's logs.
+_ALLOWED_TRUTH_READERS = {"Explorer._render", "Explorer._record_truth", "Explorer._record_path"}
+
+
+def _guarded_drone_class():
+    import collections
+    import os
+    import sys
+
+    from geoexplore.sim.drone import Drone
+
+    class GuardedDrone(Drone):
+        readers: collections.Counter = collections.Counter()
+
+    def guard(name):
+        attr = getattr(Drone, name)
+
+        def reader(self, *a):
+            f = sys._getframe(1)
+            if not f.f_code.co_filename.endswith(os.path.join("sim", "drone.py")):
+                GuardedDrone.readers[f.f_code.co_qualname] += 1
+            return attr.fget(self) if isinstance(attr, property) else attr(self, *a)
+
+        return property(reader) if isinstance(attr, property) else reader
+
+    for n in _TRUTH:
+        setattr(GuardedDrone, n, guard(n))
+    return GuardedDrone
+
+
+def test_truth_guard_sees_a_forbidden_read(room):
+    # the guard itself can fail: a read from outside the allowed methods is recorded
+    ex = Explorer(ExploreConfig(world="room", mode="slam", real_life=True, max_time_s=1.0), world=room)
+    ex.drone.__class__ = _guarded_drone_class()
+    ex.step()
+    _ = ex.drone.position
+    readers = set(ex.drone.readers)
+    assert "test_truth_guard_sees_a_forbidden_read" in readers
+    assert readers - {"test_truth_guard_sees_a_forbidden_read"} <= _ALLOWED_TRUTH_READERS
+
+
+@pytest.mark.slow
+def test_real_life_takes_off_scales_from_navdata_and_explores_without_ground_truth(room):
+    from geoexplore.explore.report import summarize
+
+    cfg = ExploreConfig(world="room", mode="slam", real_life=True, max_time_s=16.0, seed=0)
+    ex = Explorer(cfg, world=room)
+    ex.drone.__class__ = _guarded_drone_class()
+    phases = []
+    while not ex.done:
+        info = ex.step()
+        if not phases or phases[-1] != info.phase:
+            phases.append(info.phase)
+    d = summarize(ex)
+    assert phases[:3] == ["takeoff", "init", "explore"]
+    assert d["slam"]["takeoff_done_s"] > 1.0  # the automatic take-off from the floor takes seconds
+    sc = d["slam"]["scale_init"]
+    assert sc is not None and sc["n_pairs"] >= 10 and sc["reference_spread_m"] >= 0.3
+    assert sc["scale"] == pytest.approx(d["slam"]["alignment_scale"], rel=0.05)
+    assert ex.n_paths >= 1 and d["coverage"] > 0.1  # it explored
+    assert d["collisions"] == 0
+    assert d["ate_rmse_m"] is not None and d["ate_rmse_m"] <= 0.10
+    # structurally: nothing in the loop read the true pose except rendering and the report's logs
+    assert set(ex.drone.readers) <= _ALLOWED_TRUTH_READERS, dict(ex.drone.readers)
+    assert ex.drone.readers["Explorer._render"] >= int(16.0 * cfg.frame_rate_hz) - 1

@@ -22,6 +22,8 @@ from geoexplore.planning.scenes import ROOM, room_boxes, scanned_map
 from geoexplore.planning.snapshot import Path, PlanFailure, PlannerSnapshot
 
 CFG = PolicyConfig(rrt=RRTStarConfig(time_budget_s=None))
+# the first release's greedy gain/time ranking on the viewpoint layer's own gains (still an option)
+GREEDY = dataclasses.replace(CFG, global_tour=False, gain_model="cluster")
 START = np.array([1.5, 1.5, 1.0])
 
 
@@ -109,20 +111,20 @@ def test_gain_weighs_gain_against_time(open_room):
     near_small = frontier(1, [(2.5, 1.5, 1.0)], gains=[5])
     far_big = frontier(2, [(6.5, 6.5, 1.0)], gains=[400])
     far_small = frontier(3, [(6.5, 1.5, 1.0)], gains=[5])
-    planner = make_planner("gain", CFG)
+    planner = make_planner("gain", GREEDY)
     r = planner.plan(snap(open_room, frontiers=(near_small, far_big, far_small)))
     assert r.frontier_id == 2  # 400 / (7.1 m / 1.5 m/s) beats 5 / (1 m / 1.5 m/s)
     # the score is the FUEL ratio with the planned path length
     expected = 400 / (r.length / CFG.v_max + 0.0 / CFG.yaw_rate_max)
     assert r.info["score"] == pytest.approx(expected)
-    r2 = make_planner("gain", CFG).plan(snap(open_room, frontiers=(near_small, far_small)))
+    r2 = make_planner("gain", GREEDY).plan(snap(open_room, frontiers=(near_small, far_small)))
     assert r2.frontier_id == 1
 
 
 def test_yaw_change_costs_time(open_room):
     ahead = frontier(1, [(3.5, 1.5, 1.0)], gains=[20], yaw=0.0)
     behind = frontier(2, [(3.5, 1.5, 1.0)], gains=[20], yaw=np.pi)
-    g = GainPlanner(CFG)
+    g = GainPlanner(GREEDY)
     s = snap(open_room, yaw=0.0, frontiers=(behind, ahead))
     ranked = g.rank(s, g.candidates(s))
     assert ranked[0].frontier_id == 1 and ranked[0].key > ranked[1].key
@@ -224,17 +226,17 @@ def test_gain_options_switch_and_tour(open_room):
 
     small = frontier(1, [(3.5, 1.5, 1.0)], gains=[5])
     big = frontier(2, [(2.0, 4.0, 1.0)], gains=[500])
-    switching = make_planner("gain", dc.replace(CFG, switch_factor=2.0))
+    switching = make_planner("gain", dc.replace(GREEDY, switch_factor=2.0))
     first = switching.plan(snap(open_room, frontiers=(small,)))
     assert first.frontier_id == 1
     assert switching.plan(snap(open_room, frontiers=(small,))) is first  # nothing better: kept
     assert switching.plan(snap(open_room, frontiers=(small, big))).frontier_id == 2  # 100x the gain: switch
-    keeping = make_planner("gain", CFG)  # default: keep the target while it is valid and alive
+    keeping = make_planner("gain", GREEDY)  # default: keep the target while it is valid and alive
     first = keeping.plan(snap(open_room, frontiers=(small,)))
     assert keeping.plan(snap(open_room, frontiers=(small, big))) is first
 
     fs = (frontier(1, [(6.5, 1.5, 1.0)]), frontier(2, [(2.5, 1.5, 1.0)]), frontier(3, [(4.5, 1.5, 1.0)]))
-    touring = make_planner("gain", dc.replace(CFG, tour_frontiers=10))
+    touring = make_planner("gain", dc.replace(GREEDY, tour_frontiers=10))
     r = touring.plan(snap(open_room, frontiers=fs))
     assert r.frontier_id == 2 and "score" in r.info  # the tour from the drone visits x = 2.5 first
 
