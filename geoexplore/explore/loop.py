@@ -407,7 +407,7 @@ class Explorer:
     def _info(self) -> StepInfo:
         cov = self.coverage_rows[-1][1] if self.coverage_rows else None
         state = self.terminated or (self.phase if self.phase == "init" else self.follower.mode.value)
-        return StepInfo(self.stamp, self.phase, state, cov, len(self.frontiers._clusters), self.terminated)
+        return StepInfo(self.stamp, self.phase, state, cov, self.frontiers.n_clusters, self.terminated)
 
     def _dead_reckoned_pose(self, nav) -> np.ndarray:
         """Last estimate moved by the navdata velocity over one step (no ground truth)."""

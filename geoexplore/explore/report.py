@@ -131,7 +131,7 @@ def summarize(explorer) -> dict:
                          "sampled": ex.coverage_eval.sampled,
                          "surface_points": int(ex.coverage_eval.surface_points.shape[0])},
         "planning": {"replans": ex.n_replans, "paths": ex.n_paths, "failures": ex.n_plan_failures,
-                     "frontiers_left": len(ex.frontiers._clusters)},
+                     "frontiers_left": ex.frontiers.n_clusters},
         "replan_ms_median": float(np.median(rw) * 1e3) if rw else None,
         "replan_ms_p95": float(np.percentile(rw, 95) * 1e3) if rw else None,
         "steps": ex.step_index,

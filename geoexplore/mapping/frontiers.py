@@ -182,6 +182,11 @@ class FrontierTracker:
     def n_frontier_voxels(self) -> int:
         return int(self._meta[0])
 
+    @property
+    def n_clusters(self) -> int:
+        """Number of frontier clusters (of at least the minimum size) at the last update."""
+        return len(self._clusters)
+
     def _lin_to_keys(self, lin):
         kmin = np.asarray(self._geom[1], np.int64)
         n = np.asarray(self._geom[2], np.int64) - kmin + 1

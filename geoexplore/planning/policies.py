@@ -55,6 +55,24 @@ PlanResult = Path | VelocityCommand | PlanFailure
 _FACE_NEIGHBOURS = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]], dtype=np.int64)
 
 
+def _unique_keys(keys: np.ndarray) -> np.ndarray:
+    """Unique rows of (n, 3) int64 voxel keys, sorted by (x, y, z).
+
+    One 1-D sort of packed 21-bit fields: ``np.unique(axis=0)`` sorts rows as structured
+    values and was 30-100x slower on the ~10^5 neighbour keys of a frontier.
+    """
+    if len(keys) == 0:
+        return keys.reshape(0, 3)
+    lo = keys.min(axis=0)
+    span = keys.max(axis=0) - lo
+    if np.any(span >= 1 << 21):
+        return np.unique(keys, axis=0)
+    k = keys - lo
+    code = np.unique((k[:, 0] << 42) | (k[:, 1] << 21) | k[:, 2])
+    mask = (1 << 21) - 1
+    return np.stack([code >> 42, (code >> 21) & mask, code & mask], axis=1) + lo
+
+
 @runtime_checkable
 class Planner(Protocol):
     """What the exploration loop needs from a planner."""
@@ -546,19 +564,24 @@ class GainPlanner(FrontierPlanner):
         if not keys:
             return np.zeros(len(cands))
         K = np.concatenate(keys)
-        nb = np.unique((K[:, None, :] + _FACE_NEIGHBOURS[None]).reshape(-1, 3), axis=0)
+        # Only a sample of ``visible_targets`` targets is ray cast, so a sample of the frontier voxels
+        # (4x that many, evenly in key order) is expanded; the target count is scaled back to all of them.
+        n_all = len(K)
+        if n_all > 4 * self.config.visible_targets:
+            K = K[np.linspace(0, n_all - 1, 4 * self.config.visible_targets).round().astype(np.int64)]
+        nb = _unique_keys((K[:, None, :] + _FACE_NEIGHBOURS[None]).reshape(-1, 3))
         res = float(view.resolution)
         P = (nb + 0.5) * res
         lo, hi = np.asarray(snapshot.omega.lo), np.asarray(snapshot.omega.hi)
         inside = np.all((P > lo) & (P < hi), axis=1)
         nb, P = nb[inside], P[inside]
         P = P[view.state_at_keys(nb) == -1] if len(nb) else P
-        total = len(P)
-        if total == 0:
+        total = len(P) * (n_all / len(K))
+        if len(P) == 0:
             return np.zeros(len(cands))
         m = self.config.visible_targets
-        if total > m:
-            P = P[np.linspace(0, total - 1, m).round().astype(np.int64)]
+        if len(P) > m:
+            P = P[np.linspace(0, len(P) - 1, m).round().astype(np.int64)]
         cam = self.config.camera or ARDRONE_FRONT
         Tbc = T_BODY_CAM
         intr = np.array([cam.fx, cam.fy, cam.cx, cam.cy, cam.width, cam.height], dtype=np.float64)
