@@ -132,6 +132,17 @@ class MappingConfig:
         A covisibility edge needs this many shared points (15).
     triangulation_neighbours : int
         Triangulate against this many best covisible keyframes (20 mono in ORB-SLAM; fewer here).
+    min_baseline_depth_ratio : float
+        Skip a neighbour when baseline / its median scene depth is below this (0.01, ORB-SLAM).
+    min_parallax_deg : float
+        Triangulate a match only when its rays meet at more than this angle (ORB-SLAM: cos 0.9998,
+        1.15 degrees).
+    sparse_keyframe_points : int
+        A keyframe tracking fewer map points than this triangulates with the two thresholds below
+        instead (0 disables). 100 on testworld V1_01 (slow forward flight, issue 4): tracked after init
+        40 -> 92 %, ATE 11.7 -> 4.0 % of the path; the room orbit never has such keyframes (identical run).
+    sparse_baseline_depth_ratio, sparse_parallax_deg : float
+        The relaxed baseline / depth and parallax of such a keyframe.
     min_found_ratio : float
         Cull a recent point when found/visible < this (0.25).
     ba_window : int
@@ -149,6 +160,11 @@ class MappingConfig:
 
     covisibility_min_shared: int = 15
     triangulation_neighbours: int = 5
+    min_baseline_depth_ratio: float = 0.01
+    min_parallax_deg: float = 1.146
+    sparse_keyframe_points: int = 100
+    sparse_baseline_depth_ratio: float = 0.003
+    sparse_parallax_deg: float = 0.5
     min_found_ratio: float = 0.25
     ba_window: int = 5
     ba_fixed: int = 2

@@ -97,12 +97,18 @@ class LocalMapper:
         neighbours = m.covisible(kf, self.cfg.triangulation_neighbours)
         P1 = K @ kf.T_cam_world[:3]
         O1 = kf.center
+        # a keyframe that tracks few points (slow forward flight: little parallax anywhere) accepts
+        # lower-parallax points rather than let the map starve; well-tracked keyframes keep ORB-SLAM's checks
+        sparse = int((kf.point_ids >= 0).sum()) < self.cfg.sparse_keyframe_points
+        min_ratio = self.cfg.sparse_baseline_depth_ratio if sparse else self.cfg.min_baseline_depth_ratio
+        max_cos = np.cos(np.radians(self.cfg.sparse_parallax_deg if sparse else self.cfg.min_parallax_deg))
         created = 0
         for nb in neighbours:
             f2 = nb.features
             baseline = np.linalg.norm(nb.center - O1)
             depths = self._median_depth(nb)
-            if not np.isfinite(depths) or baseline / depths < 0.01:
+            if not np.isfinite(depths) or baseline / depths < min_ratio:
+                log.debug("kf %d nb %d: baseline/depth %.4f, skipped", kf.id, nb.id, baseline / depths)
                 continue  # too little baseline for this neighbour's scene depth
             F21 = fundamental_between(kf, nb, K)
             e2 = K @ (nb.T_cam_world[:3, :3] @ O1 + nb.T_cam_world[:3, 3])
@@ -119,7 +125,7 @@ class LocalMapper:
             d1 = np.linalg.norm(r1, axis=1)
             d2 = np.linalg.norm(r2, axis=1)
             cos_par = (r1 * r2).sum(1) / np.maximum(d1 * d2, 1e-12)
-            ok &= (cos_par > 0) & (cos_par < 0.9998)
+            ok &= (cos_par > 0) & (cos_par < max_cos)
             for T, ff, ii in ((kf.T_cam_world, f1, i1), (nb.T_cam_world, f2, i2)):
                 pc = Xs @ T[:3, :3].T + T[:3, 3]
                 z = pc[:, 2]
@@ -133,6 +139,8 @@ class LocalMapper:
             ratio_dist = d2 / np.maximum(d1, 1e-12)
             ratio_oct = sf ** (f1.levels[i1] - f2.levels[i2]).astype(np.float64)
             ok &= ~((ratio_dist * ratio_factor < ratio_oct) | (ratio_dist > ratio_oct * ratio_factor))
+            log.debug("kf %d nb %d: baseline/depth %.4f, %d matches, %d pass the checks", kf.id, nb.id,
+                      baseline / depths, len(i1), int(ok.sum()))
             for j in np.flatnonzero(ok).tolist():
                 a, b = int(i1[j]), int(i2[j])
                 if kf.point_ids[a] >= 0 or nb.point_ids[b] >= 0:

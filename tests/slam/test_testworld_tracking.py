@@ -28,8 +28,8 @@ def testworld_sequence(tmp_path_factory):
     return out
 
 
-REASON = ("testworld V1_01 with velocity heading: yaw up to 340 deg/s at 0.1-0.3 m/s loses the map (issue 4): "
-          "23.7 % tracked after init, ATE 6.5 % of the path")
+REASON = ("testworld V1_01, velocity heading capped at 45 deg/s, slow forward flight (issue 4): 92 % tracked after "
+          "init, ATE 4.0 % of the path, cloud median 1.7 m (scale drift at low parallax)")
 
 
 @pytest.mark.xfail(strict=True, raises=AssertionError, reason=REASON)

@@ -1,0 +1,87 @@
+"""Local mapping's triangulation on synthetic keyframes with ground-truth poses."""
+
+import numpy as np
+import pytest
+
+from geoexplore.slam.config import MappingConfig
+from geoexplore.slam.local_mapping import LocalMapper
+from geoexplore.slam.map import Map
+from geoexplore.slam.synthetic import make_scene, observe
+
+
+def _slow_sideways_map(n_views: int, step: float, n_mapped: int = 100):
+    """Keyframes ``step`` metres apart sharing ``n_mapped`` ground-truth points; the last one is new.
+
+    Each keyframe sees the same mapped points (so all are covisible) and has its other keypoints
+    unmatched, ready for triangulation. Returns the map, the keyframes and the keypoint -> scene
+    point index of each keyframe.
+    """
+    scene = make_scene(1000, n_views, "sideways", step=step, depth=(3.0, 6.0), seed=3)
+    m = Map(covisibility_min_shared=15)
+    obs = [observe(scene, i, noise_px=0.3, flip_bits=2, seed=50 + i) for i in range(n_views)]
+    kfs = [m.add_keyframe(float(i), scene.T_cam_world(i), f) for i, (f, _) in enumerate(obs)]
+    common = obs[0][1]
+    for _f, idx in obs[1:]:
+        common = np.intersect1d(common, idx)
+    common = common[common >= 0][:n_mapped]
+    pts = {}
+    for kf, (_f, idx) in zip(kfs, obs):
+        for p in common.tolist():
+            k = int(np.flatnonzero(idx == p)[0])
+            if p not in pts:
+                pts[p] = m.add_point(scene.points_world[p], kf, k)
+            elif kf is not kfs[-1]:
+                m.add_observation(pts[p], kf, k)
+            else:
+                kf.point_ids[k] = pts[p].id  # the new keyframe's tracked points; process_keyframe adds them
+    for mp in pts.values():
+        m.update_point(mp)
+    for kf in kfs[:-1]:
+        m.update_connections(kf)
+    return scene, m, kfs, obs
+
+
+@pytest.mark.parametrize("neighbours, expect_points", [(5, False), (20, True)])
+def test_triangulation_reaches_back_to_a_keyframe_with_enough_baseline(neighbours, expect_points):
+    # 6 mm per keyframe at ~4.5 m depth: the 5 newest neighbours have baseline/depth < 0.01 and are
+    # skipped; only keyframes 8+ back give enough baseline (the slow EuRoC V1_01 hover, issue 4)
+    scene, m, kfs, obs = _slow_sideways_map(n_views=21, step=0.006)
+    cfg = MappingConfig(triangulation_neighbours=neighbours, min_baseline_depth_ratio=0.01, min_parallax_deg=1.146,
+                        sparse_keyframe_points=0)
+    mapper = LocalMapper(m, scene.camera.K, cfg)
+    new = kfs[-1]
+    mapper.process_keyframe(new)
+    created = mapper.create_points(new)
+    if not expect_points:
+        assert created == 0
+        return
+    assert created > 50
+    idx_new = obs[-1][1]
+    err = []
+    for pid in mapper.recent:
+        mp = m.points[pid]
+        k = mp.observations[new.id]
+        assert idx_new[k] >= 0
+        gt = scene.points_world[idx_new[k]]
+        err.append(np.linalg.norm(mp.xyz - gt) / np.linalg.norm(gt - new.center))
+    # relative to the depth: 0.3 px noise over a ~0.1 m baseline at ~4.5 m gives ~4 %; wrong matches far more
+    assert np.median(err) < 0.08
+
+
+@pytest.mark.parametrize("sparse_points, expect_points", [(0, False), (1000, True)])
+def test_sparse_keyframe_triangulates_at_lower_parallax(sparse_points, expect_points):
+    # 6 mm per keyframe, only the 3 newest neighbours: baseline/depth 0.004-0.005, parallax < 0.6 deg. The
+    # strict checks create nothing; a keyframe counted as sparse (it tracks 100 < 1000 points) does.
+    scene, m, kfs, obs = _slow_sideways_map(n_views=21, step=0.006)
+    cfg = MappingConfig(triangulation_neighbours=3, sparse_keyframe_points=sparse_points,
+                        sparse_baseline_depth_ratio=0.003, sparse_parallax_deg=0.3)
+    mapper = LocalMapper(m, scene.camera.K, cfg)
+    new = kfs[-1]
+    mapper.process_keyframe(new)
+    created = mapper.create_points(new)
+    assert (created >= 10) if expect_points else (created == 0)
+    if expect_points:
+        idx_new = obs[-1][1]
+        err = [np.linalg.norm(m.points[p].xyz - scene.points_world[idx_new[m.points[p].observations[new.id]]])
+               / np.linalg.norm(m.points[p].xyz - new.center) for p in mapper.recent]
+        assert np.median(err) < 0.3  # low parallax: tens of percent in depth, but not wrong matches
