@@ -15,7 +15,7 @@ Voxels are named by their linear domain key ``lin = rx + nx (ry + ny rz)``
 import numpy as np
 from numba import njit
 
-from geoexplore.mapping.raycast import UNKNOWN, table_lookup
+from geoexplore.mapping.raycast import UNKNOWN, line_of_sight_free, table_lookup
 
 NONE = np.int32(-2)
 BLOCK_SHIFT = 2  # 4 voxels per block side: frontier voxels lie on surfaces, small blocks waste less
@@ -654,9 +654,6 @@ def _gain_at_least(i, need, cand, yaw, t_lo, t_hi, targets, R_bc, t_bc, intr, ma
     R0, R1, R2 = kmax[0] - k0, kmax[1] - k1, kmax[2] - k2
     nbx, nby = nb[0], nb[1]
     hmask = tkeys.shape[0] - 1
-    half = 0.5 * res
-    cached = np.int64(-2)
-    blk = np.int64(-1)
     c = np.cos(yaw[i])
     s = np.sin(yaw[i])
     for a in range(3):
@@ -690,85 +687,9 @@ def _gain_at_least(i, need, cand, yaw, t_lo, t_hi, targets, R_bc, t_bc, intr, ma
         if g + (nf - jj) < need:
             return -1
         j = infr[jj]
-        rx = targets[j, 0] - ox
-        ry = targets[j, 1] - oy
-        rz = targets[j, 2] - oz
-        # line of sight: a voxel walk through free voxels only, the target's own voxel excluded
-        length = np.sqrt(rx * rx + ry * ry + rz * rz)
-        if length <= 0.0:
-            continue
-        dx = rx / length
-        dy = ry / length
-        dz = rz / length
-        kx = np.int64(np.floor(ox * inv_res)) - k0
-        ky = np.int64(np.floor(oy * inv_res)) - k1
-        kz = np.int64(np.floor(oz * inv_res)) - k2
-        ex = np.int64(np.floor(targets[j, 0] * inv_res)) - k0
-        ey = np.int64(np.floor(targets[j, 1] * inv_res)) - k1
-        ez = np.int64(np.floor(targets[j, 2] * inv_res)) - k2
-        stx = 1 if dx > 0 else (-1 if dx < 0 else 0)
-        sty = 1 if dy > 0 else (-1 if dy < 0 else 0)
-        stz = 1 if dz > 0 else (-1 if dz < 0 else 0)
-        tmx = ((kx + k0 + 0.5) * res + stx * half - ox) / dx if stx != 0 else np.inf
-        tmy = ((ky + k1 + 0.5) * res + sty * half - oy) / dy if sty != 0 else np.inf
-        tmz = ((kz + k2 + 0.5) * res + stz * half - oz) / dz if stz != 0 else np.inf
-        tdx = res / abs(dx) if stx != 0 else np.inf
-        tdy = res / abs(dy) if sty != 0 else np.inf
-        tdz = res / abs(dz) if stz != 0 else np.inf
-        visible = True
-        while True:
-            if kx == ex and ky == ey and kz == ez:
-                break
-            if kx < 0 or kx > R0 or ky < 0 or ky > R1 or kz < 0 or kz > R2:
-                visible = False  # outside the domain counts as unknown
-                break
-            bkey = (kx >> 3) + nbx * ((ky >> 3) + nby * (kz >> 3))
-            if bkey != cached:
-                cached = bkey
-                hh = np.uint64(bkey)
-                hh ^= hh >> np.uint64(33)
-                hh *= np.uint64(0xFF51AFD7ED558CCD)
-                hh ^= hh >> np.uint64(33)
-                hpos = np.int64(hh & np.uint64(hmask))
-                blk = -1
-                while True:
-                    hk_ = tkeys[hpos]
-                    if hk_ == bkey:
-                        blk = tvals[hpos]
-                        break
-                    if hk_ == -1:
-                        break
-                    hpos = (hpos + 1) & hmask
-            if blk < 0:
-                visible = False
-                break
-            vv = blocks[blk, (kx & 7) + 8 * (ky & 7) + 64 * (kz & 7)]
-            if vv == UNKNOWN or vv > 0:
-                visible = False
-                break
-            if tmx < tmy:
-                if tmx < tmz:
-                    if tmx > length:
-                        break  # numerically past the end: the end voxel is next
-                    kx += stx
-                    tmx += tdx
-                else:
-                    if tmz > length:
-                        break
-                    kz += stz
-                    tmz += tdz
-            else:
-                if tmy < tmz:
-                    if tmy > length:
-                        break
-                    ky += sty
-                    tmy += tdy
-                else:
-                    if tmz > length:
-                        break
-                    kz += stz
-                    tmz += tdz
-        if visible:
+        # line of sight through free voxels only, the target's own voxel excluded
+        if line_of_sight_free(ox, oy, oz, targets[j, 0], targets[j, 1], targets[j, 2], res, inv_res, k0, k1, k2,
+                              R0, R1, R2, nbx, nby, hmask, tkeys, tvals, blocks):
             g += 1
     return g
 

@@ -591,6 +591,95 @@ def segment_first_hit(starts, ends, res, inv_res, kmin, kmax, nb, tkeys, tvals, 
     return out
 
 
+@njit(cache=True, inline="always")
+def line_of_sight_free(ox, oy, oz, tx, ty, tz, res, inv_res, k0, k1, k2, R0, R1, R2, nbx, nby, hmask, tkeys, tvals,
+                       blocks) -> bool:
+    """True when the voxel walk (3D DDA) from (ox, oy, oz) to (tx, ty, tz) passes free voxels only.
+
+    The end voxel is excluded; unknown, occupied and outside-the-domain voxels block. Scalars
+    only, and inlined: a helper taking the map's arrays as a real call costs a refcount round
+    trip per array, which dominated the gain loops (``view_gains`` and the viewpoint layer's
+    branch and bound both call this). ``k0..k2`` = kmin, ``R0..R2`` = kmax - kmin, ``nbx, nby``
+    the block grid, ``hmask`` the hash table's mask.
+    """
+    rx = tx - ox
+    ry = ty - oy
+    rz = tz - oz
+    length = np.sqrt(rx * rx + ry * ry + rz * rz)
+    if length <= 0.0:
+        return False
+    half = 0.5 * res
+    dx = rx / length
+    dy = ry / length
+    dz = rz / length
+    kx = np.int64(np.floor(ox * inv_res)) - k0
+    ky = np.int64(np.floor(oy * inv_res)) - k1
+    kz = np.int64(np.floor(oz * inv_res)) - k2
+    ex = np.int64(np.floor(tx * inv_res)) - k0
+    ey = np.int64(np.floor(ty * inv_res)) - k1
+    ez = np.int64(np.floor(tz * inv_res)) - k2
+    stx = 1 if dx > 0 else (-1 if dx < 0 else 0)
+    sty = 1 if dy > 0 else (-1 if dy < 0 else 0)
+    stz = 1 if dz > 0 else (-1 if dz < 0 else 0)
+    tmx = ((kx + k0 + 0.5) * res + stx * half - ox) / dx if stx != 0 else np.inf
+    tmy = ((ky + k1 + 0.5) * res + sty * half - oy) / dy if sty != 0 else np.inf
+    tmz = ((kz + k2 + 0.5) * res + stz * half - oz) / dz if stz != 0 else np.inf
+    tdx = res / abs(dx) if stx != 0 else np.inf
+    tdy = res / abs(dy) if sty != 0 else np.inf
+    tdz = res / abs(dz) if stz != 0 else np.inf
+    cached = np.int64(-2)
+    blk = np.int64(-1)
+    while True:
+        if kx == ex and ky == ey and kz == ez:
+            return True
+        if kx < 0 or kx > R0 or ky < 0 or ky > R1 or kz < 0 or kz > R2:
+            return False  # outside the domain counts as unknown
+        bkey = (kx >> 3) + nbx * ((ky >> 3) + nby * (kz >> 3))
+        if bkey != cached:
+            cached = bkey
+            hh = np.uint64(bkey)
+            hh ^= hh >> np.uint64(33)
+            hh *= np.uint64(0xFF51AFD7ED558CCD)
+            hh ^= hh >> np.uint64(33)
+            hpos = np.int64(hh & np.uint64(hmask))
+            blk = -1
+            while True:
+                hk_ = tkeys[hpos]
+                if hk_ == bkey:
+                    blk = tvals[hpos]
+                    break
+                if hk_ == -1:
+                    break
+                hpos = (hpos + 1) & hmask
+        if blk < 0:
+            return False
+        v = blocks[blk, (kx & 7) + 8 * (ky & 7) + 64 * (kz & 7)]
+        if v == UNKNOWN or v > 0:
+            return False
+        if tmx < tmy:
+            if tmx < tmz:
+                if tmx > length:
+                    return True  # numerically past the end: the end voxel is next
+                kx += stx
+                tmx += tdx
+            else:
+                if tmz > length:
+                    return True
+                kz += stz
+                tmz += tdz
+        else:
+            if tmy < tmz:
+                if tmy > length:
+                    return True
+                ky += sty
+                tmy += tdy
+            else:
+                if tmz > length:
+                    return True
+                kz += stz
+                tmz += tdz
+
+
 @njit(cache=True)
 def view_gains(cand, yaw, t_lo, t_hi, targets, R_bc, t_bc, intr, max_range, res, inv_res, kmin, kmax, nb, tkeys,
                tvals, blocks):
@@ -609,9 +698,6 @@ def view_gains(cand, yaw, t_lo, t_hi, targets, R_bc, t_bc, intr, max_range, res,
     R0, R1, R2 = kmax[0] - k0, kmax[1] - k1, kmax[2] - k2
     nbx, nby = nb[0], nb[1]
     hmask = tkeys.shape[0] - 1
-    half = 0.5 * res
-    cached = np.int64(-2)
-    blk = np.int64(-1)
     rwc = np.empty((3, 3))
     for i in range(nc):
         c = np.cos(yaw[i])
@@ -641,87 +727,9 @@ def view_gains(cand, yaw, t_lo, t_hi, targets, R_bc, t_bc, intr, max_range, res,
             v = fy * pcy / pcz + cy
             if u < -0.5 or u > w - 0.5 or v < -0.5 or v > h - 0.5:
                 continue
-            # line of sight by DDA through free voxels only, the target's own voxel excluded
-            # (written out rather than calling _segment_blocked: helper calls taking arrays cost a
-            # refcount round trip per array, which dominated this loop)
-            tx = targets[j, 0]
-            ty = targets[j, 1]
-            tz = targets[j, 2]
-            length = np.sqrt(rx * rx + ry * ry + rz * rz)
-            if length <= 0.0:
-                continue
-            dx = rx / length
-            dy = ry / length
-            dz = rz / length
-            kx = np.int64(np.floor(ox * inv_res)) - k0
-            ky = np.int64(np.floor(oy * inv_res)) - k1
-            kz = np.int64(np.floor(oz * inv_res)) - k2
-            ex = np.int64(np.floor(tx * inv_res)) - k0
-            ey = np.int64(np.floor(ty * inv_res)) - k1
-            ez = np.int64(np.floor(tz * inv_res)) - k2
-            stx = 1 if dx > 0 else (-1 if dx < 0 else 0)
-            sty = 1 if dy > 0 else (-1 if dy < 0 else 0)
-            stz = 1 if dz > 0 else (-1 if dz < 0 else 0)
-            tmx = ((kx + k0 + 0.5) * res + stx * half - ox) / dx if stx != 0 else np.inf
-            tmy = ((ky + k1 + 0.5) * res + sty * half - oy) / dy if sty != 0 else np.inf
-            tmz = ((kz + k2 + 0.5) * res + stz * half - oz) / dz if stz != 0 else np.inf
-            tdx = res / abs(dx) if stx != 0 else np.inf
-            tdy = res / abs(dy) if sty != 0 else np.inf
-            tdz = res / abs(dz) if stz != 0 else np.inf
-            visible = True
-            while True:
-                if kx == ex and ky == ey and kz == ez:
-                    break
-                if kx < 0 or kx > R0 or ky < 0 or ky > R1 or kz < 0 or kz > R2:
-                    visible = False  # outside the domain counts as unknown
-                    break
-                bkey = (kx >> 3) + nbx * ((ky >> 3) + nby * (kz >> 3))
-                if bkey != cached:
-                    cached = bkey
-                    hh = np.uint64(bkey)
-                    hh ^= hh >> np.uint64(33)
-                    hh *= np.uint64(0xFF51AFD7ED558CCD)
-                    hh ^= hh >> np.uint64(33)
-                    hpos = np.int64(hh & np.uint64(hmask))
-                    blk = -1
-                    while True:
-                        hk_ = tkeys[hpos]
-                        if hk_ == bkey:
-                            blk = tvals[hpos]
-                            break
-                        if hk_ == -1:
-                            break
-                        hpos = (hpos + 1) & hmask
-                if blk < 0:
-                    visible = False
-                    break
-                v = blocks[blk, (kx & 7) + 8 * (ky & 7) + 64 * (kz & 7)]
-                if v == UNKNOWN or v > 0:
-                    visible = False
-                    break
-                if tmx < tmy:
-                    if tmx < tmz:
-                        if tmx > length:
-                            break  # numerically past the end: the end voxel is next
-                        kx += stx
-                        tmx += tdx
-                    else:
-                        if tmz > length:
-                            break
-                        kz += stz
-                        tmz += tdz
-                else:
-                    if tmy < tmz:
-                        if tmy > length:
-                            break
-                        ky += sty
-                        tmy += tdy
-                    else:
-                        if tmz > length:
-                            break
-                        kz += stz
-                        tmz += tdz
-            if visible:
+            # line of sight through free voxels only, the target's own voxel excluded
+            if line_of_sight_free(ox, oy, oz, targets[j, 0], targets[j, 1], targets[j, 2], res, inv_res, k0, k1, k2,
+                                  R0, R1, R2, nbx, nby, hmask, tkeys, tvals, blocks):
                 g += 1
         out[i] = g
     return out
