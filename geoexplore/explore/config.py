@@ -76,7 +76,8 @@ class ExploreConfig:
     keep_trajectory_every : int
         Keep every k-th step's poses in memory for the trajectory files (bounded memory).
     drone, follower, frontier, viewpoint, policy_config, slam, alignment : frozen configs
-        None = the layer's defaults (policy_config: deterministic RRT*, seeded from ``seed``).
+        None = the layer's defaults (policy_config: deterministic RRT*, seeded from ``seed``; in slam
+        mode with ``path_margin`` 0.25 m instead of 0.1 m, for the thin structures a sparse map misses).
     """
 
     world: str = "room"

@@ -36,6 +36,8 @@ from geoexplore.geometry.transforms import T_BODY_CAM, yaw_matrix
 
 log = logging.getLogger(__name__)
 
+SLAM_PATH_MARGIN = 0.25  # m beyond the body radius for planned paths in slam mode (PolicyConfig.path_margin)
+
 
 @dataclass(frozen=True)
 class StepInfo:
@@ -123,7 +125,11 @@ class Explorer:
                                                  max_range=min(self.max_range, 10.0)) if large else ViewpointConfig())
         self.frontiers = FrontierTracker(fcfg, vcfg, camera=self.camera, T_body_cam=T_BODY_CAM)
         if planner is None:
-            pc = cfg.policy_config or PolicyConfig(seed=cfg.seed + 1, rrt=RRTStarConfig(time_budget_s=None))
+            # slam mode plans with a wider berth: the sparse SLAM map barely sees thin structures (the
+            # room's 6 cm ladder rails are mostly cleared by rays to the wall behind), and 0.1 m grazed a
+            # rail on every seed where 0.25 m did not
+            margin = {"path_margin": SLAM_PATH_MARGIN} if cfg.mode == "slam" else {}
+            pc = cfg.policy_config or PolicyConfig(seed=cfg.seed + 1, rrt=RRTStarConfig(time_budget_s=None), **margin)
             planner = make_planner(cfg.policy, pc)
         elif not isinstance(planner, Planner):
             raise ExploreError(f"planner must have a name and a plan(snapshot) method, got {type(planner).__name__}")
