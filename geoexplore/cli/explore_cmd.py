@@ -4,9 +4,9 @@ import sys
 
 #: Default --max-time per mode, simulated seconds: slam runs the Python ORB SLAM on every frame (about 10-15
 #: frames per wall second on 2 cores), so its default keeps the plain ``geoexplore explore`` to a few minutes.
-#: 100 s: the room is 83-86 % covered by then on seeds 0 and 1 (docs/benchmarks/explore.md); longer slam runs
-#: cover more but meet the thin ladder, which the sparse map barely sees, more often.
-DEFAULT_MAX_TIME = {"slam": 100.0, "oracle": 240.0}
+#: 130 s: with the slam-mode path margin (0.25 m) the room is 86-87 % covered by then on seeds 0-2, without
+#: contact (75-83 % at 100 s; docs/benchmarks/explore.md).
+DEFAULT_MAX_TIME = {"slam": 130.0, "oracle": 240.0}
 
 
 def add_parser(sub):
