@@ -62,30 +62,39 @@ def record(seq_dir: Path, world: str, traj: str, variant: str, duration: float) 
     return seq_dir
 
 
-def run_geoexplore(seq, images, out: Path, seed: int, downscale: float = 1.0) -> dict:
-    """One preloaded run; writes trajectory.txt and map.ply into ``out``; returns the figures."""
+def run_geoexplore(seq, images, out: Path, seed: int, downscale: float = 1.0, prefetch: bool = True) -> dict:
+    """One preloaded run; writes trajectory.txt and map.ply into ``out``; returns the figures.
+
+    FPS is wall-clock throughput after initialisation, as the peer's: with ``prefetch`` the
+    features come from the worker process (the other core), and the time spent waiting for
+    them is inside the measured span. ``cpu_ms`` is the tracking process' CPU only.
+    """
     import cv2
 
     from geoexplore.io.ply import write_ply
     from geoexplore.io.trajectory_files import write_tum
     from geoexplore.slam.config import SlamConfig
+    from geoexplore.slam.prefetch import FeaturePrefetcher
     from geoexplore.slam.system import Slam
 
     cam = seq.camera if downscale == 1.0 else seq.camera.scaled(downscale)
     if downscale != 1.0:
         images = [cv2.resize(im, (cam.width, cam.height), interpolation=cv2.INTER_AREA) for im in images]
-    slam = Slam(cam, SlamConfig(seed=seed))
+    config = SlamConfig(seed=seed)
+    slam = Slam(cam, config)
     wall, cpu, n_after, started = 0.0, 0.0, 0, False
     load0 = os.getloadavg()[0]
     t_all = time.perf_counter()
-    for t, im in zip(seq.timestamps.tolist(), images):
-        t0, c0 = time.perf_counter(), time.process_time()
-        r = slam.track(im, t)
-        if started:
-            wall += time.perf_counter() - t0
-            cpu += time.process_time() - c0
-            n_after += 1
-        started = started or r.state == "ok"
+    with FeaturePrefetcher(images, cam, config.orb, worker=prefetch) as frames:
+        for i, t in enumerate(seq.timestamps.tolist()[: len(images)]):
+            t0, c0 = time.perf_counter(), time.process_time()
+            im, feats, _ = frames.get(i)
+            r = slam.track(im, t, features=feats)
+            if started:
+                wall += time.perf_counter() - t0
+                cpu += time.process_time() - c0
+                n_after += 1
+            started = started or r.state == "ok"
     total = time.perf_counter() - t_all
     st = slam.stats()
     out.mkdir(parents=True, exist_ok=True)

@@ -32,6 +32,9 @@ def add_parser(sub):
     p.add_argument("--extractor", choices=["orbslam", "opencv"], default="orbslam",
                    help="ORB-SLAM-style extractor (default) or plain cv2.ORB_create")
     p.add_argument("--no-local-ba", action="store_true", help="disable local bundle adjustment")
+    p.add_argument("--no-prefetch", action="store_true",
+                   help="extract features in the tracking process (default: a worker process reads and extracts "
+                        "the next frames on the other core; same result)")
     p.add_argument("--evaluate", action="store_true",
                    help="ATE after Sim(3) against the sequence's ground truth (+ cloud accuracy with gt_cloud.ply)")
     p.add_argument("--skip-missing", action="store_true", help="drop listed images that are missing on disk")
@@ -126,7 +129,7 @@ def run(args) -> int:
     bar, progress = _progress_bar()
     try:
         result = run_sequence(seq, config, downscale=args.downscale, max_frames=args.max_frames, progress=progress,
-                              load_map=args.load_map, save_map=args.save_map)
+                              load_map=args.load_map, save_map=args.save_map, prefetch=not args.no_prefetch)
     finally:
         if bar is not None:
             bar.close()

@@ -1,6 +1,7 @@
 """The monocular SLAM system: ``Slam(camera, config).track(image, timestamp)``.
 
-Design (docs/slam.md): one thread. Tracking runs on every frame; when it decides on a
+Design (docs/slam.md): one tracking thread (``run_sequence`` extracts the next frames' features
+in a worker process, :mod:`geoexplore.slam.prefetch`). Tracking runs on every frame; when it decides on a
 keyframe, local mapping (with a bounded GTSAM local BA) runs synchronously before the
 next frame. Python threads would only interleave under the GIL (pySLAM's local mapping
 falls behind tracking that way), and the synchronous order makes a seeded run
@@ -22,7 +23,7 @@ from geoexplore.slam.initializer import reconstruct_two_view
 from geoexplore.slam.local_mapping import LocalMapper
 from geoexplore.slam.map import Map
 from geoexplore.slam.matching import search_for_initialization
-from geoexplore.slam.orb import OrbExtractor
+from geoexplore.slam.orb import OrbExtractor, OrbFeatures
 from geoexplore.slam.timing import FrameTiming, StageTimer
 from geoexplore.slam.tracking import (
     Frame,
@@ -296,7 +297,7 @@ class Slam:
         self._start_map()
 
     # --- public API --------------------------------------------------------------------------
-    def track(self, image, timestamp: float) -> TrackResult:
+    def track(self, image, timestamp: float, features: OrbFeatures | None = None) -> TrackResult:
         """Track one image; never raises on image content (black, saturated, textureless -> lost).
 
         Parameters
@@ -305,16 +306,23 @@ class Slam:
             Must match the camera's size.
         timestamp : float
             Seconds.
+        features : OrbFeatures, optional
+            The image's features, already extracted with ``OrbExtractor(config.orb, camera)``
+            (e.g. by :class:`~geoexplore.slam.prefetch.FeaturePrefetcher` on the other core).
+            They replace the tracker's own extraction; while initialising, the tracker still
+            extracts with its doubled budget and ignores them.
         """
         img = np.asarray(image)
         if img.ndim not in (2, 3) or img.shape[:2] != (self.camera.height, self.camera.width):
             raise SlamError(f"image must be ({self.camera.height}, {self.camera.width}) to match the camera, "
                             f"got {img.shape}")
+        if features is not None and not isinstance(features, OrbFeatures):
+            raise SlamError(f"features must be OrbFeatures, got {type(features).__name__}")
         self._frame_index += 1
         t0 = time.perf_counter()
         timer = StageTimer()
         try:
-            result = self._track(img, float(timestamp), timer)
+            result = self._track(img, float(timestamp), timer, features)
         except (np.linalg.LinAlgError, RuntimeError, ValueError, FloatingPointError) as exc:
             # numerical trouble in one frame must not end the run: count it as lost
             log.warning("frame %d (t=%.6f): tracking failed: %s", self._frame_index, timestamp, exc)
@@ -348,7 +356,14 @@ class Slam:
         else:
             self._records.append((result.timestamp, result.state, self.map_id, -1, None))
 
-    def _track(self, img, timestamp, timer) -> TrackResult:
+    def _charge_wait(self, ms: float) -> None:
+        """Add time spent waiting for prefetched features to the last frame's timing, as extraction."""
+        t = self._timings[-1]
+        stages = dict(t.stages)
+        stages["extraction"] = stages.get("extraction", 0.0) + float(ms)
+        self._timings[-1] = replace(t, total=t.total + float(ms), stages=stages)
+
+    def _track(self, img, timestamp, timer, features=None) -> TrackResult:
         if self._t_first is None:
             self._t_first = time.perf_counter()
         if self.state == "not_initialized":
@@ -358,7 +373,7 @@ class Slam:
                 return result
             return self._initialize(img, timestamp, timer)
         with timer("extraction"):
-            feats = self.extractor(img)
+            feats = features if features is not None else self.extractor(img)
         frame = Frame(timestamp, feats)
         cfg = self.config.tracking
         state = "lost"
@@ -734,7 +749,7 @@ class SequenceRun:
 
 
 def run_sequence(sequence, config: SlamConfig | None = None, downscale: float = 1.0, max_frames=None,
-                 progress=None, load_map=None, save_map=None) -> SequenceRun:
+                 progress=None, load_map=None, save_map=None, prefetch: bool = True) -> SequenceRun:
     """Run the SLAM over a :class:`geoexplore.io.sequences.Sequence` (EuRoC ASL or TUM).
 
     Parameters
@@ -750,15 +765,18 @@ def run_sequence(sequence, config: SlamConfig | None = None, downscale: float = 
         Start from this saved map (:meth:`Slam.load_map`); with ``config.localization_only`` it stays frozen.
     save_map : path, optional
         Write the final map there (:meth:`Slam.save_map`).
+    prefetch : bool
+        Read and extract the next frames in a worker process while tracking
+        (:class:`~geoexplore.slam.prefetch.FeaturePrefetcher`); the result is the same as
+        without. The time the tracker waits for a frame's features counts as its extraction.
 
     Raises
     ------
     SlamError
         Fewer than 2 frames, or fewer than 2 readable frames.
     """
-    import cv2
-
     from geoexplore.errors import InputFormatError
+    from geoexplore.slam.prefetch import FeaturePrefetcher
 
     config = config if config is not None else SlamConfig()
 
@@ -773,25 +791,32 @@ def run_sequence(sequence, config: SlamConfig | None = None, downscale: float = 
         slam.load_map(load_map)
     results = []
     unreadable = 0
-    for i in range(n):
-        t = float(sequence.timestamps[i])
-        try:
-            img = sequence.image(i)
-        except InputFormatError as exc:
-            log.warning("frame %d: %s; skipped (counted as lost)", i, exc)
-            unreadable += 1
-            results.append(slam.skip(t))
+    source = FeaturePrefetcher(sequence.image_paths[:n], camera, config.orb, worker=prefetch)
+    try:
+        for i in range(n):
+            t = float(sequence.timestamps[i])
+            t_wait = time.perf_counter()
+            try:
+                img, feats, shape = source.get(i)
+            except InputFormatError as exc:
+                log.warning("frame %d: %s; skipped (counted as lost)", i, exc)
+                unreadable += 1
+                results.append(slam.skip(t))
+                if progress is not None:
+                    progress(i + 1, n)
+                continue
+            wait_ms = 1e3 * (time.perf_counter() - t_wait)
+            if shape != (sequence.camera.height, sequence.camera.width):
+                raise SlamError(f"{sequence.image_paths[i]}: image is {shape[1]}x{shape[0]} but the calibration "
+                                f"says {sequence.camera.width}x{sequence.camera.height}")
+            results.append(slam.track(img, t, features=feats))
+            if feats is not None:
+                # the worker's extraction overlaps tracking; only the time spent waiting for it is charged
+                slam._charge_wait(wait_ms)
             if progress is not None:
                 progress(i + 1, n)
-            continue
-        if img.shape[:2] != (sequence.camera.height, sequence.camera.width):
-            raise SlamError(f"{sequence.image_paths[i]}: image is {img.shape[1]}x{img.shape[0]} but the calibration "
-                            f"says {sequence.camera.width}x{sequence.camera.height}")
-        if downscale != 1.0:
-            img = cv2.resize(img, (camera.width, camera.height), interpolation=cv2.INTER_AREA)
-        results.append(slam.track(img, t))
-        if progress is not None:
-            progress(i + 1, n)
+    finally:
+        source.close()
     if n - unreadable < 2:
         raise SlamError(f"{sequence.name}: only {n - unreadable} readable frame(s); SLAM needs at least 2")
     stats = slam.stats()

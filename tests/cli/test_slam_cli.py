@@ -95,6 +95,42 @@ def test_outputs_and_evaluate(room_seq, tmp_path, capsys):
     assert "ATE (Sim3) RMSE" in capsys.readouterr().out
 
 
+def test_prefetch_gives_the_inline_result(room_seq, tmp_path):
+    """Features extracted ahead in the worker process are the tracker's own: same outputs, byte for byte."""
+    outs = []
+    for flag in ([], ["--no-prefetch"]):
+        out = tmp_path / ("inline" if flag else "prefetch")
+        assert main(["slam", str(room_seq), "--out", str(out), "--seed", "3", *flag]) == 0
+        outs.append(out)
+    for name in ("trajectory.txt", "keyframes.txt", "map.ply"):
+        assert (outs[0] / name).read_bytes() == (outs[1] / name).read_bytes(), name
+    stats = json.loads((outs[0] / "stats.json").read_text())
+    assert stats["tracked"] > 30
+
+
+def test_prefetcher_order_and_unreadable_frames(small_seq, tmp_path):
+    from geoexplore.errors import InputFormatError
+    from geoexplore.geometry import EUROC_CAM0
+    from geoexplore.slam.config import OrbConfig
+    from geoexplore.slam.orb import OrbExtractor
+    from geoexplore.slam.prefetch import FeaturePrefetcher
+
+    root, names = small_seq
+    data = root / "mav0" / "cam0" / "data"
+    (data / names[1]).write_bytes(b"not a png")
+    paths = [data / n for n in names[:3]]
+    with FeaturePrefetcher(paths, EUROC_CAM0, OrbConfig()) as pre:
+        assert pre.active
+        img, feats, shape = pre.get(0)
+        assert shape == (480, 752) and img.shape == (480, 752)
+        ref = OrbExtractor(OrbConfig(), EUROC_CAM0)(img)
+        assert np.array_equal(feats.uv, ref.uv) and np.array_equal(feats.descriptors, ref.descriptors)
+        with pytest.raises(InputFormatError, match=names[1]):
+            pre.get(1)
+        with pytest.raises(ValueError, match="in order"):
+            pre.get(0)
+
+
 def test_corrupt_image_is_skipped_as_lost(small_seq, tmp_path, caplog):
     root, names = small_seq
     (root / "mav0/cam0/data" / names[3]).write_bytes(b"\x89PNG not really")
