@@ -318,18 +318,13 @@ class Vocabulary:
     @staticmethod
     def load(path=None) -> Vocabulary:
         """Read a vocabulary file; ``None`` loads the one shipped with geoexplore."""
+        from geoexplore.io.npz_files import read_versioned_npz
+
         path = Path(DEFAULT_VOCABULARY if path is None else path)
-        try:
-            z = np.load(path, allow_pickle=False)
-        except (OSError, ValueError) as exc:
-            raise InputFormatError(f"{path}: cannot read vocabulary ({exc})") from exc
-        with z:
-            if "format" not in z or str(z["format"]) != FORMAT:
-                raise InputFormatError(f"{path}: not a geoexplore vocabulary (missing format '{FORMAT}')")
-            if int(z["version"]) != VERSION:
-                raise InputFormatError(f"{path}: vocabulary version {int(z['version'])}, expected {VERSION}")
-            voc = Vocabulary(int(z["k"]), int(z["levels"]), z["node_desc"], z["node_children"], z["node_depth"],
-                             z["node_word"], z["idf"])
+        z = read_versioned_npz(path, FORMAT, VERSION, "vocabulary",
+                               ("k", "levels", "node_desc", "node_children", "node_depth", "node_word", "idf"))
+        voc = Vocabulary(int(z["k"]), int(z["levels"]), z["node_desc"], z["node_children"], z["node_depth"],
+                         z["node_word"], z["idf"])
         if voc.node_desc.shape[1:] != (32,) or voc.node_children.shape != (len(voc.node_desc), voc.k):
             raise InputFormatError(f"{path}: inconsistent vocabulary arrays")
         return voc

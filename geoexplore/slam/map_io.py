@@ -138,24 +138,13 @@ def load_map(path):
     InputFormatError
         Not a geoexplore map, another version, or inconsistent arrays (the message names the file).
     """
+    from geoexplore.io.npz_files import read_versioned_npz
     from geoexplore.slam.map import Keyframe, Map, MapPoint
     from geoexplore.slam.orb import OrbFeatures
 
     path = Path(path)
-    try:
-        z = np.load(path, allow_pickle=False)
-    except (OSError, ValueError) as exc:
-        raise InputFormatError(f"{path}: cannot read map file ({exc})") from exc
-    with z:
-        if "format" not in z or str(z["format"]) != FORMAT:
-            raise InputFormatError(f"{path}: not a geoexplore map (missing format '{FORMAT}')")
-        if int(z["version"]) != VERSION:
-            raise InputFormatError(f"{path}: map version {int(z['version'])}, this geoexplore reads {VERSION}")
-        missing = [k for k in _REQUIRED if k not in z]
-        if missing:
-            raise InputFormatError(f"{path}: map file lacks arrays {missing}")
-        a = {k: z[k] for k in _REQUIRED}
-        meta = json.loads(str(z["meta_json"]))
+    a = read_versioned_npz(path, FORMAT, VERSION, "map", (*_REQUIRED, "meta_json"))
+    meta = json.loads(str(a.pop("meta_json")))
     nk = len(a["kf_id"])
     N = len(a["feat_uv"])
     off = a["kf_offset"]
