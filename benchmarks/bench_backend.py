@@ -3,17 +3,20 @@
 Each row times one way of building the same problem in GTSAM, so the choices in
 geoexplore/slam/backend.py are measured, not guessed:
 
-* pose-only: one vectorised CustomFactor (geoexplore) vs one GenericProjectionFactorCal3_S2
-  per point with the points pinned by NonlinearEqualityPoint3 or by tight priors;
+* pose-only: the numba LM kernel (geoexplore's default, ``solver="numba"``) vs GTSAM's LM on
+  one vectorised CustomFactor (``solver="gtsam"``, the reference) side by side in CPU time,
+  and vs one GenericProjectionFactorCal3_S2 per point with the points pinned by
+  NonlinearEqualityPoint3 or by tight priors;
 * local BA: Levenberg–Marquardt with landmarks-first (Schur) ordering and gauge priors
   (geoexplore) vs COLAMD ordering, vs NonlinearEqualityPose3 gauge, vs iSAM2 (one
   batch update plus relinearising updates);
 * pose graph and global BA at the sizes of a small loop.
 
-    python benchmarks/bench_backend.py [--repeat N]
+    python benchmarks/bench_backend.py [--repeat N] [--pose-only]
 
-Prints a Markdown table (median ms of N runs) and the machine. The machine is
-shared with other jobs while this runs, so the figures are pessimistic.
+Prints a Markdown table (median ms of N runs; the numba/gtsam pose-only rows in CPU ms,
+``time.process_time``) and the machine. The machine is shared with other jobs while this
+runs, so the wall-clock figures are pessimistic.
 """
 
 from __future__ import annotations
@@ -30,7 +33,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from _machine import cpu_model
+from _machine import cpu_model, machine_line
 from scipy.spatial.transform import Rotation  # noqa: E402
 
 from geoexplore.geometry import Sim3, invert, make_T  # noqa: E402
@@ -49,6 +52,17 @@ def timeit(fn, repeat):
         t = time.perf_counter()
         out = fn()
         ts.append(1e3 * (time.perf_counter() - t))
+    return float(np.median(ts)), out
+
+
+def cpu_timeit(fn, repeat):
+    """Median CPU ms of ``repeat`` calls (process_time: less sensitive to other jobs than wall time)."""
+    ts = []
+    out = None
+    for _ in range(repeat):
+        t = time.process_time()
+        out = fn()
+        ts.append(1e3 * (time.process_time() - t))
     return float(np.median(ts)), out
 
 
@@ -169,24 +183,61 @@ def ba_variant(pert, pts, obs, variant, iters=10):
     return g.error(r)
 
 
+def report(rows, pose_rows):
+    """Print the Markdown tables and the machine."""
+    print("| operation | size | median ms | result |")
+    print("|---|---|---:|---|")
+    for name, size, ms, res in rows:
+        print(f"| {name} | {size} | {ms:.1f} | {res} |")
+    print("\n| pose-only | gtsam CPU ms | numba CPU ms | gtsam / numba |")
+    print("|---|---:|---:|---:|")
+    for n, g, nb in pose_rows:
+        print(f"| {n} points, 4 rounds | {g:.2f} | {nb:.3f} | {g / nb:.1f}x |")
+    print(f"\nmachine: {cpu_model()}, {os.cpu_count()} cores ({platform.machine()}), "
+          f"load average {os.getloadavg()[0]:.1f} (shared with other jobs: figures are pessimistic)")
+    print(f"machine: {machine_line()}")
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--repeat", type=int, default=5)
+    ap.add_argument("--pose-only", action="store_true", help="only the pose-only rows (fast)")
     args = ap.parse_args(argv)
     rng = np.random.default_rng(0)
     rows = []
 
-    # pose-only optimisation
+    # pose-only optimisation: the numba kernel and the GTSAM reference side by side
+    from geoexplore.slam.pose_kernels import warmup
+
+    warmup()  # compile (or load from the cache) before timing
+    pose_rows = []
     for n in (100, 300, 1000):
         T, T0, P, uv, lv = pose_problem(n, rng)
-        ms, res = timeit(functools.partial(backend.optimize_pose, T0, P, uv, lv, K), args.repeat)
-        err = np.linalg.norm(res.T_cam_world[:3, 3] - T[:3, 3])
-        rows.append(("optimize_pose (geoexplore: vectorised CustomFactor)", f"{n} points", ms, f"{1e3 * err:.1f} mm"))
-        if n <= 300:
+        res = {}
+        ms = {}
+        for solver in ("gtsam", "numba"):
+            fn = functools.partial(backend.optimize_pose, T0, P, uv, lv, K, solver=solver)
+            fn()
+            # process_time ticks in ~1 ms steps on some kernels: time batches of 10 calls
+            ms[solver], res[solver] = cpu_timeit(lambda fn=fn: [fn() for _ in range(10)][-1],
+                                                 max(args.repeat, 5))
+            ms[solver] /= 10
+        err = np.linalg.norm(res["numba"].T_cam_world[:3, 3] - T[:3, 3])
+        same = np.abs(res["numba"].T_cam_world - res["gtsam"].T_cam_world).max()
+        masks = int((res["numba"].inlier_mask != res["gtsam"].inlier_mask).sum())
+        rows.append(("optimize_pose, solver=gtsam (LM on one vectorised CustomFactor), CPU ms", f"{n} points",
+                     ms["gtsam"], f"{1e3 * np.linalg.norm(res['gtsam'].T_cam_world[:3, 3] - T[:3, 3]):.1f} mm"))
+        rows.append(("optimize_pose, solver=numba (geoexplore default), CPU ms", f"{n} points", ms["numba"],
+                     f"{1e3 * err:.1f} mm; max |dT| vs gtsam {same:.1e}, {masks} mask differences"))
+        pose_rows.append((n, ms["gtsam"], ms["numba"]))
+        if n <= 300 and not args.pose_only:
             for pin in ("equality", "prior"):
                 ms2, T2 = timeit(functools.partial(pose_with_projection_factors, T0, P, uv, lv, pin), 1)
                 rows.append((f"pose-only, ProjectionFactor per point + {pin} on points", f"{n} points", ms2,
                              f"{1e3 * np.linalg.norm(T2[:3, 3] - T[:3, 3]):.1f} mm"))
+    if args.pose_only:
+        report(rows, pose_rows)
+        return
 
     # local BA
     for nk, n in ((10, 1500),):
@@ -237,12 +288,7 @@ def main(argv=None):
     rows.append(("estimate_sim3 (RANSAC + Umeyama)", "200 matches, 40 % wrong", ms,
                  f"{r.n_inliers} inliers, {r.iterations} hypotheses, scale {r.S12.s:.4f}"))
 
-    print("| operation | size | median ms | result |")
-    print("|---|---|---:|---|")
-    for name, size, ms, res in rows:
-        print(f"| {name} | {size} | {ms:.1f} | {res} |")
-    print(f"\nmachine: {cpu_model()}, {os.cpu_count()} cores ({platform.machine()}), "
-          f"load average {os.getloadavg()[0]:.1f} (shared with other jobs: figures are pessimistic)")
+    report(rows, pose_rows)
 
 
 if __name__ == "__main__":

@@ -220,6 +220,9 @@ class _PoseOnlyProblem:
         return (e * sqrt_w[:, None]).ravel()
 
 
+POSE_SOLVERS = ("numba", "gtsam")
+
+
 def optimize_pose(
     T_cam_world_init,
     points_world,
@@ -233,18 +236,19 @@ def optimize_pose(
     iterations: int = 10,
     min_inliers: int = 10,
     robust_rounds: int = 2,
+    solver: str = "numba",
 ) -> PoseOptResult:
     """Pose-only optimisation of one camera against fixed map points (ORB-SLAM's PoseOptimization).
 
-    Runs ``rounds`` rounds of ``iterations`` Levenberg–Marquardt iterations
-    (GTSAM), each starting from the initial pose as ORB-SLAM does; after each
+    Runs ``rounds`` rounds of up to ``iterations`` Levenberg–Marquardt iterations,
+    each starting from the initial pose as ORB-SLAM does; after each
     round every observation (inliers and current outliers) is reclassified by
     its whitened squared error against ``chi2``, and outliers are excluded from
     the next round. The Huber kernel is used in the first ``robust_rounds``
     rounds and dropped afterwards (ORB-SLAM drops it at round index 2).
     A round whose kernel and inlier set equal the previous round's is skipped:
     from the same start it would return the same pose (the result is the same
-    as running it, at a third less GTSAM time on a typical frame).
+    as running it, at a third less solver time on a typical frame).
 
     Parameters
     ----------
@@ -262,6 +266,12 @@ def optimize_pose(
         ORB-SLAM's values by default (4, 5.991, 1.2, sqrt(5.991), 10, 2).
     min_inliers : int
         ``ok`` requires at least this many inliers (ORB-SLAM stops below 10 edges).
+    solver : {"numba", "gtsam"}
+        ``"numba"`` (default): the fused LM kernel of :mod:`geoexplore.slam.pose_kernels`.
+        ``"gtsam"``: ``gtsam.LevenbergMarquardtOptimizer`` on one vectorised
+        CustomFactor, the reference the numba LM follows step for step (same
+        model, retraction, damping schedule and stopping rules; ~10x slower,
+        docs/slam_backend.md).
 
     Returns
     -------
@@ -269,7 +279,8 @@ def optimize_pose(
         Falsy with a reason when there are too few correspondences or inliers
         or the optimisation fails.
     """
-    gtsam = _gtsam()
+    if solver not in POSE_SOLVERS:
+        raise SlamError(f"solver must be one of {POSE_SOLVERS}, got {solver!r}")
     T0 = _check_T(T_cam_world_init, "T_cam_world_init")
     P = as_points(points_world, "points_world", allow_empty=True)
     uv = as_points(keypoints_uv, "keypoints_uv", dim=2, allow_empty=True)
@@ -283,25 +294,50 @@ def optimize_pose(
     if n < need:
         return PoseOptResult(T0.copy(), np.zeros(n, bool), 0, False, f"only {n} correspondences (< {need})")
 
-    prob = _PoseOnlyProblem(K, P, uv, level_inv_sigma(lv, scale_factor), huber_delta)
+    inv_sigma = level_inv_sigma(lv, scale_factor)
+    rounds_of = _gtsam_pose_rounds if solver == "gtsam" else _numba_pose_rounds
+    run, classify, pose, matrix_of = rounds_of(K, P, uv, inv_sigma, huber_delta, T0, iterations)
+    inlier = np.ones(n, dtype=bool)
+    last = None  # (robust, inlier mask) of the round that produced pose
+    for r in range(rounds):
+        robust = r < robust_rounds
+        if last is not None and last[0] == robust and np.array_equal(last[1], inlier):
+            # every round starts from pose0: the same kernel on the same inliers gives the same
+            # pose and the same classification again, so the round would change nothing
+            continue
+        if int(inlier.sum()) < min_inliers:
+            break  # ORB-SLAM stops when fewer than 10 edges are left
+        last = (robust, inlier)
+        pose, failure = run(robust, inlier)
+        if failure:
+            return PoseOptResult(T0.copy(), np.zeros(n, bool), 0, False, f"optimisation failed: {failure}")
+        inlier = classify(pose) <= chi2
+    T_cw = np.linalg.inv(matrix_of(pose))
+    T_cw[3] = (0, 0, 0, 1)
+    n_in = int(inlier.sum())
+    if n_in < min_inliers:
+        return PoseOptResult(T_cw, inlier, n_in, False, f"only {n_in} inliers (< {min_inliers})")
+    return PoseOptResult(T_cw, inlier, n_in, True, "ok")
+
+
+def _gtsam_pose_rounds(K, P, uv, inv_sigma, huber_delta, T0, iterations):
+    """``(run, classify, pose0, matrix_of)`` of the GTSAM reference: LM on one CustomFactor per round.
+
+    ``run(robust, inlier) -> (pose, failure)`` runs one round from the initial pose,
+    ``classify(pose)`` returns every observation's whitened squared error and
+    ``matrix_of(pose)`` the (4, 4) ``T_world_cam``; here a pose is that matrix.
+    """
+    gtsam = _gtsam()
+    prob = _PoseOnlyProblem(K, P, uv, inv_sigma, huber_delta)
     key = gtsam.symbol("x", 0)
     params = gtsam.LevenbergMarquardtParams()
     params.setMaxIterations(int(iterations))
     params.setVerbosityLM("SILENT")
     pose0 = _pose3_from_T_cam_world(T0)
-    T_wc = pose0.matrix()
-    inlier = np.ones(n, dtype=bool)
-    last = None  # (robust, inlier mask) of the round that produced T_wc
-    for r in range(rounds):
-        prob.robust = r < robust_rounds
-        if last is not None and last[0] == prob.robust and np.array_equal(last[1], inlier):
-            # every round starts from pose0: the same kernel on the same inliers gives the same
-            # pose and the same classification again, so the round would change nothing
-            continue
+
+    def run(robust, inlier):
+        prob.robust = robust
         m = prob.select(inlier)
-        if m < min_inliers:
-            break  # ORB-SLAM stops when fewer than 10 edges are left
-        last = (prob.robust, inlier)
         graph = gtsam.NonlinearFactorGraph()
         graph.add(gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(2 * m), [key], prob.error_function))
         values = gtsam.Values()
@@ -309,15 +345,42 @@ def optimize_pose(
         try:
             result = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
         except RuntimeError as exc:  # indeterminant system: too few or degenerate points
-            return PoseOptResult(T0.copy(), np.zeros(n, bool), 0, False, f"optimisation failed: {exc}")
-        T_wc = result.atPose3(key).matrix()
-        inlier = prob.chi2(T_wc) <= chi2
-    T_cw = np.linalg.inv(T_wc)
-    T_cw[3] = (0, 0, 0, 1)
-    n_in = int(inlier.sum())
-    if n_in < min_inliers:
-        return PoseOptResult(T_cw, inlier, n_in, False, f"only {n_in} inliers (< {min_inliers})")
-    return PoseOptResult(T_cw, inlier, n_in, True, "ok")
+            return None, str(exc)
+        return result.atPose3(key).matrix(), ""
+
+    return run, prob.chi2, pose0.matrix(), lambda T_wc: T_wc
+
+
+def _numba_pose_rounds(K, P, uv, inv_sigma, huber_delta, T0, iterations):
+    """As :func:`_gtsam_pose_rounds` for the numba LM (:func:`geoexplore.slam.pose_kernels.pose_lm`).
+
+    A pose is ``(R, t)`` of ``T_world_cam``.
+    """
+    from geoexplore.slam import pose_kernels as pk
+
+    cam = np.array([K[0, 0], K[0, 1], K[0, 2], K[1, 1], K[1, 2]])
+    # T_world_cam = inverse(T_cam_world), written as _pose3_from_T_cam_world does
+    R0 = np.ascontiguousarray(T0[:3, :3].T)
+    t0 = -(T0[:3, :3].T @ T0[:3, 3])
+    k = float(huber_delta)
+    it = int(iterations)
+
+    def run(robust, inlier):
+        R, t, status, _ = pk.pose_lm(R0, t0, P, uv, inv_sigma, inlier, cam, k, robust, it)
+        if status != pk.STATUS_OK:
+            return None, "the reprojection error is not finite"
+        return (R, t), ""
+
+    def classify(pose):
+        return pk.pose_chi2(pose[0], pose[1], P, uv, inv_sigma, cam)
+
+    def matrix_of(pose):
+        T = np.eye(4)
+        T[:3, :3] = pose[0]
+        T[:3, 3] = pose[1]
+        return T
+
+    return run, classify, (R0, t0), matrix_of
 
 
 # --------------------------------------------------------------------------------------------------

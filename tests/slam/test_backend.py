@@ -173,30 +173,37 @@ def test_local_ba_rejects_unknown_ids_and_handles_empty():
     assert not r and r.reason == "no observations"
 
 
-def test_optimize_pose_skips_rounds_that_would_repeat(monkeypatch):
+@pytest.mark.parametrize("solver", ["numba", "gtsam"])
+def test_optimize_pose_skips_rounds_that_would_repeat(monkeypatch, solver):
     """A round with the previous round's kernel and inliers is skipped, and the pose is that of running it."""
-    import gtsam
+    if solver == "gtsam":
+        import gtsam as owner
 
+        name = "LevenbergMarquardtOptimizer"
+    else:
+        from geoexplore.slam import pose_kernels as owner
+
+        name = "pose_lm"
     T, T0, P, uv, lv, _ = pose_scene(np.random.default_rng(3), outlier_frac=0.0, noise=False)
     runs = []
-    real = gtsam.LevenbergMarquardtOptimizer
+    real = getattr(owner, name)
 
     def counting(*args):
         runs.append(1)
         return real(*args)
 
-    monkeypatch.setattr(gtsam, "LevenbergMarquardtOptimizer", counting)
-    res4 = optimize_pose(T0, P, uv, lv, K, rounds=4, robust_rounds=2)
+    monkeypatch.setattr(owner, name, counting)
+    res4 = optimize_pose(T0, P, uv, lv, K, rounds=4, robust_rounds=2, solver=solver)
     n4 = len(runs)
     # exact data: no observation changes class, so rounds 1 and 3 repeat rounds 0 and 2
     assert res4.ok and res4.n_inliers == len(P)
     assert n4 == 2
     # the same pose as the two rounds that ran, bit for bit
-    res2 = optimize_pose(T0, P, uv, lv, K, rounds=2, robust_rounds=1)
+    res2 = optimize_pose(T0, P, uv, lv, K, rounds=2, robust_rounds=1, solver=solver)
     assert np.array_equal(res4.T_cam_world, res2.T_cam_world)
     assert np.array_equal(res4.inlier_mask, res2.inlier_mask)
     # with outliers the classification changes after the first round: more rounds run
     T, T0, P, uv, lv, _ = pose_scene(np.random.default_rng(4), outlier_frac=0.3, noise=True)
     runs.clear()
-    res = optimize_pose(T0, P, uv, lv, K, rounds=4, robust_rounds=2)
+    res = optimize_pose(T0, P, uv, lv, K, rounds=4, robust_rounds=2, solver=solver)
     assert res.ok and len(runs) >= 3
