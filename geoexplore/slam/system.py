@@ -17,7 +17,7 @@ import numpy as np
 
 from geoexplore.errors import SlamError
 from geoexplore.geometry.trajectory import Trajectory
-from geoexplore.slam import backend
+from geoexplore.slam import backend, pose_kernels
 from geoexplore.slam.config import SlamConfig
 from geoexplore.slam.initializer import reconstruct_two_view
 from geoexplore.slam.local_mapping import LocalMapper
@@ -101,6 +101,8 @@ class Slam:
         self.K = np.asarray(camera.K, np.float64)
         self.bounds = ImageBounds.of(camera)
         self.extractor = OrbExtractor(config.orb, camera)
+        # compile (or load from numba's cache) the pose solver now, not inside the first tracked frame
+        pose_kernels.warmup()
         # ORB-SLAM doubles the feature budget while initialising a monocular map
         self.init_extractor = OrbExtractor(replace(config.orb, n_features=2 * config.orb.n_features), camera)
         self.maps: list[Map] = []
