@@ -81,15 +81,15 @@ def run(world: BoxRoom, omega: Cuboid, start, policy: str, steps: int, n_points:
         T_wc = T_wb @ T_BODY_CAM
         pts = depth_scan(world, T_wc, n_points, rng)
         m.insert_scan(pts, T_wc[:3, 3], max_range=scan_range)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         ft.update(m)
         frontiers = ft.frontiers  # viewpoints of new clusters are computed on this access
         t1 = time.perf_counter()
         snap = PlannerSnapshot(float(k), T_wb, m.snapshot(), omega, frontiers=frontiers, map_version=m.scan_count)
         planner.current = None  # force a full replan: goal selection + RRT* every time
         result = planner.plan(snap)
-        t2 = time.perf_counter()
-        rows.append((t1 - t0, t2 - t1, t2 - t0, bool(result), (result.info.get("method") if result else None)))
+        t2, c2 = time.perf_counter(), time.process_time()
+        rows.append((t1 - t0, t2 - t1, t2 - t0, c2 - c0, bool(result), (result.info.get("method") if result else None)))
         if not result:
             yaw += 0.6  # look elsewhere (a stuck planner in a real loop would end the run)
             continue
@@ -101,7 +101,7 @@ def run(world: BoxRoom, omega: Cuboid, start, policy: str, steps: int, n_points:
             yaw = float(result.yaws[-1])
         elif np.hypot(seg[0], seg[1]) > 1e-6:
             yaw = float(np.arctan2(seg[1], seg[0]))
-    return np.array([r[:3] for r in rows]), [r[3] for r in rows], [r[4] for r in rows], m
+    return np.array([r[:4] for r in rows]), [r[4] for r in rows], [r[5] for r in rows], m
 
 
 def summarise(name, res, policy, t, ok, methods):
@@ -109,7 +109,7 @@ def summarise(name, res, policy, t, ok, methods):
     n_rrt = sum(1 for x in methods if x == "rrt*")
     return (f"| {name} | {res:g} m | {policy} | {len(t)} | {np.mean(ok):.0%} | {n_rrt} | {np.median(ms[:, 0]):.1f} | "
             f"{np.median(ms[:, 1]):.1f} | **{np.median(ms[:, 2]):.1f}** | {np.percentile(ms[:, 2], 90):.1f} | "
-            f"{ms[:, 2].max():.1f} | {np.median(ms[:, 2]) / 24.0:.2f} |")
+            f"{ms[:, 2].max():.1f} | {np.median(ms[:, 3]):.1f} | {np.median(ms[:, 2]) / 24.0:.2f} |")
 
 
 def bench_queries(world: BoxRoom, omega: Cuboid, start, n=2000):
@@ -183,6 +183,7 @@ def main():
             "tw01": ("testworld 60x60x15 m", tw, tw_omega, tw_start, 0.1, {}),
             "tw02": ("testworld 60x60x15 m, loop settings", tw, tw_omega, tw_start, 0.2, large)}
     lines = []
+    load0 = ", ".join(f"{v:.1f}" for v in os.getloadavg())
     for key in args.worlds.split(","):
         name, world, omega, start, res, kw = rows[key]
         res = args.resolution or res
@@ -194,15 +195,19 @@ def main():
 
     load = ", ".join(f"{v:.1f}" for v in os.getloadavg())
     print(f"Machine: {cpu_model()}, {os.cpu_count()} logical CPUs, Python {platform.python_version()}; "
-          f"load average {load} at the end (shared with other jobs while measured: figures are pessimistic)\n")
+          f"load average {load0} at the start, {load} at the end (shared with other jobs while measured: "
+          f"figures are pessimistic)\n")
     print(f"Per scan: frontier update, then a full replan (goal selection + RRT* + simplification); "
           f"{args.points} depth points per scan. FUEL (C++): 24 ms per replan.\n")
     print("| world | voxel | policy | replans | found a path | RRT* runs* | frontier update ms (median) | "
-          "goal + RRT* ms (median) | **replan ms (median)** | p90 ms | max ms | median / FUEL's 24 ms |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+          "goal + RRT* ms (median) | **replan ms (median)** | p90 ms | max ms | replan CPU ms (median) | "
+          "median / FUEL's 24 ms |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for line in lines:
         print(line)
-    print("\n*RRT* runs: replans whose chosen path needed RRT* (the others were straight segments).")
+    print("\n*RRT* runs: replans whose chosen path needed RRT* (the others were straight segments). Wall times are "
+          "perf_counter; the CPU column is this process's time.process_time over the same span (frontier update + "
+          "replan), less sensitive to other jobs on the machine.")
     if args.no_queries:
         return
     print("\nCollision queries on the room map (µs per call):\n")

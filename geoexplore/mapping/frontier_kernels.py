@@ -751,3 +751,74 @@ def select_viewpoints(order, group_start, bound, cand, yaw, t_lo, t_hi, targets,
                 top[p - 1], top[p] = top[p], top[p - 1]
                 p -= 1
     return gain
+
+
+
+@njit(cache=True)
+def unknown_face_neighbours(keys, lo, hi, res, kmin, kmax, nb, tkeys, tvals, blocks, seen):
+    """Distinct face neighbours of ``keys`` (global keys (n, 3)) that are unknown and inside ``(lo, hi)``.
+
+    A neighbour counts when its centre ``(k + 0.5) * res`` lies strictly inside the
+    box ``lo``..``hi`` (metres; Ω, which the domain ``kmin..kmax`` covers, so such a
+    key is a domain key) and the map holds nothing for it (``UNKNOWN``). Filtering
+    before the sort that orders them is what saves the time (most neighbours of a
+    frontier voxel are known).
+
+    Returns (m,) int64 codes ``(x - kmin0) * ny * nz + (y - kmin1) * nz + (z - kmin2)``,
+    unsorted: ascending codes are keys in (x, y, z) order. ``seen`` is a zeroed
+    (ceil(nx ny nz / 8),) uint8 bit set used to emit each neighbour once; pass an
+    empty array to keep duplicates (a domain too large for a bit set) and make
+    them unique afterwards.
+    """
+    n = keys.shape[0]
+    out = np.empty(6 * n, np.int64)
+    m = 0
+    nbx = nb[0]
+    nby = nb[1]
+    ny = kmax[1] - kmin[1] + 1
+    nz = kmax[2] - kmin[2] + 1
+    dedupe = seen.shape[0] > 0
+    cached = np.int64(-2)
+    blk = np.int64(-1)
+    for i in range(n):
+        for d in range(6):
+            x = keys[i, 0]
+            y = keys[i, 1]
+            z = keys[i, 2]
+            if d == 0:
+                x += 1
+            elif d == 1:
+                x -= 1
+            elif d == 2:
+                y += 1
+            elif d == 3:
+                y -= 1
+            elif d == 4:
+                z += 1
+            else:
+                z -= 1
+            px = (np.float64(x) + 0.5) * res
+            py = (np.float64(y) + 0.5) * res
+            pz = (np.float64(z) + 0.5) * res
+            if not (px > lo[0] and px < hi[0] and py > lo[1] and py < hi[1] and pz > lo[2] and pz < hi[2]):
+                continue
+            if x < kmin[0] or x > kmax[0] or y < kmin[1] or y > kmax[1] or z < kmin[2] or z > kmax[2]:
+                continue  # cannot happen for a box inside the domain (kept for a caller's wider box)
+            rx = x - kmin[0]
+            ry = y - kmin[1]
+            rz = z - kmin[2]
+            bkey = (rx >> 3) + nbx * ((ry >> 3) + nby * (rz >> 3))
+            if bkey != cached:
+                cached = bkey
+                blk = table_lookup(tkeys, tvals, bkey)
+            if blk >= 0 and blocks[blk, (rx & 7) + 8 * (ry & 7) + 64 * (rz & 7)] != UNKNOWN:
+                continue
+            code = (rx * ny + ry) * nz + rz
+            if dedupe:
+                b = np.uint8(1 << (code & 7))
+                if seen[code >> 3] & b:
+                    continue
+                seen[code >> 3] |= b
+            out[m] = code
+            m += 1
+    return out[:m]

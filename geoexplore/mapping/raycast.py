@@ -733,3 +733,212 @@ def view_gains(cand, yaw, t_lo, t_hi, targets, R_bc, t_bc, intr, max_range, res,
                 g += 1
         out[i] = g
     return out
+
+
+@njit(cache=True)
+def free_bits(bkeys, nblk, blocks, kmin, kmax, nb):
+    """The map's free voxels as a dense bit set over the domain, for many line-of-sight walks.
+
+    Bit ``lin = rx + nx (ry + ny rz)`` (``r = key - kmin``, ``n = kmax - kmin + 1``)
+    of the returned (ceil(nx ny nz / 8),) uint8 array is set when that voxel is
+    known free (stored value <= 0). One bit per voxel of Ω: 0.84 MB for testworld
+    at 0.2 m, 32 kB for the room; building it reads every allocated block once.
+    """
+    nx = kmax[0] - kmin[0] + 1
+    ny = kmax[1] - kmin[1] + 1
+    nz = kmax[2] - kmin[2] + 1
+    bits = np.zeros((nx * ny * nz + 7) >> 3, np.uint8)
+    nbx = nb[0]
+    nby = nb[1]
+    for b in range(nblk):
+        bkey = bkeys[b]
+        bx = (bkey % nbx) << 3
+        by = ((bkey // nbx) % nby) << 3
+        bz = (bkey // (nbx * nby)) << 3
+        for lidx in range(BLOCK_VOXELS):
+            v = blocks[b, lidx]
+            if v == UNKNOWN or v > 0:
+                continue
+            rx = bx + (lidx & 7)
+            ry = by + ((lidx >> 3) & 7)
+            rz = bz + (lidx >> 6)
+            if rx >= nx or ry >= ny or rz >= nz:
+                continue
+            lin = rx + nx * (ry + ny * rz)
+            bits[lin >> 3] |= np.uint8(1 << (lin & 7))
+    return bits
+
+
+@njit(cache=True, inline="always")
+def line_of_sight_bits(ox, oy, oz, tx, ty, tz, res, inv_res, k0, k1, k2, R0, R1, R2, bits):
+    """:func:`line_of_sight_free` on a :func:`free_bits` set: the same walk, the same answer.
+
+    The voxel sequence, the end test and the domain test are those of
+    ``line_of_sight_free`` (the same float expressions); only the lookup of a
+    voxel's state differs (one bit instead of a block hash and a block read).
+    """
+    rx = tx - ox
+    ry = ty - oy
+    rz = tz - oz
+    length = np.sqrt(rx * rx + ry * ry + rz * rz)
+    if length <= 0.0:
+        return False
+    half = 0.5 * res
+    dx = rx / length
+    dy = ry / length
+    dz = rz / length
+    kx = np.int64(np.floor(ox * inv_res)) - k0
+    ky = np.int64(np.floor(oy * inv_res)) - k1
+    kz = np.int64(np.floor(oz * inv_res)) - k2
+    ex = np.int64(np.floor(tx * inv_res)) - k0
+    ey = np.int64(np.floor(ty * inv_res)) - k1
+    ez = np.int64(np.floor(tz * inv_res)) - k2
+    stx = 1 if dx > 0 else (-1 if dx < 0 else 0)
+    sty = 1 if dy > 0 else (-1 if dy < 0 else 0)
+    stz = 1 if dz > 0 else (-1 if dz < 0 else 0)
+    tmx = ((kx + k0 + 0.5) * res + stx * half - ox) / dx if stx != 0 else np.inf
+    tmy = ((ky + k1 + 0.5) * res + sty * half - oy) / dy if sty != 0 else np.inf
+    tmz = ((kz + k2 + 0.5) * res + stz * half - oz) / dz if stz != 0 else np.inf
+    tdx = res / abs(dx) if stx != 0 else np.inf
+    tdy = res / abs(dy) if sty != 0 else np.inf
+    tdz = res / abs(dz) if stz != 0 else np.inf
+    nx = R0 + 1
+    nxy = nx * (R1 + 1)
+    while True:
+        if kx == ex and ky == ey and kz == ez:
+            return True
+        if kx < 0 or kx > R0 or ky < 0 or ky > R1 or kz < 0 or kz > R2:
+            return False  # outside the domain counts as unknown
+        lin = kx + nx * ky + nxy * kz
+        if not (bits[lin >> 3] >> (lin & 7)) & 1:
+            return False
+        if tmx < tmy:
+            if tmx < tmz:
+                if tmx > length:
+                    return True  # numerically past the end: the end voxel is next
+                kx += stx
+                tmx += tdx
+            else:
+                if tmz > length:
+                    return True
+                kz += stz
+                tmz += tdz
+        else:
+            if tmy < tmz:
+                if tmy > length:
+                    return True
+                ky += sty
+                tmy += tdy
+            else:
+                if tmz > length:
+                    return True
+                kz += stz
+                tmz += tdz
+
+
+@njit(cache=True, inline="always")
+def _blocked_near_target(ox, oy, oz, tx, ty, tz, res, inv_res, k0, k1, k2, R0, R1, R2, bits, max_samples):
+    """True when the segment certainly passes a voxel that is not free (so the walk returns False).
+
+    Samples the segment from the target backwards, one voxel size apart, at most
+    ``max_samples`` points: most blocked sight lines end in unknown space a few
+    voxels before their target, which the forward walk reaches last. A sample
+    counts only when it lies inside its voxel by more than 1e-6 of a voxel on
+    every axis and that voxel is not the target's: the walk's voxel sequence
+    (crossing times accurate to ~1e-14 m) then certainly contains it, before the
+    target's voxel, so this test never claims a line the walk finds free. False
+    means "not proven", never "free".
+    """
+    rx = tx - ox
+    ry = ty - oy
+    rz = tz - oz
+    length = np.sqrt(rx * rx + ry * ry + rz * rz)
+    if length <= 0.0:
+        return False
+    dx = rx / length
+    dy = ry / length
+    dz = rz / length
+    ex = np.int64(np.floor(tx * inv_res)) - k0
+    ey = np.int64(np.floor(ty * inv_res)) - k1
+    ez = np.int64(np.floor(tz * inv_res)) - k2
+    nx = R0 + 1
+    nxy = nx * (R1 + 1)
+    eps = 1e-6
+    s = length - res
+    k = 0
+    while s > 0.0 and k < max_samples:
+        k += 1
+        fx = (ox + s * dx) * inv_res
+        fy = (oy + s * dy) * inv_res
+        fz = (oz + s * dz) * inv_res
+        s -= res
+        ix = np.floor(fx)
+        iy = np.floor(fy)
+        iz = np.floor(fz)
+        if (fx - ix < eps or fx - ix > 1.0 - eps or fy - iy < eps or fy - iy > 1.0 - eps or fz - iz < eps
+                or fz - iz > 1.0 - eps):
+            continue  # too close to a voxel face: the walk may take the neighbour
+        kx = np.int64(ix) - k0
+        ky = np.int64(iy) - k1
+        kz = np.int64(iz) - k2
+        if kx == ex and ky == ey and kz == ez:
+            continue
+        if kx < 0 or kx > R0 or ky < 0 or ky > R1 or kz < 0 or kz > R2:
+            return True
+        lin = kx + nx * ky + nxy * kz
+        if not (bits[lin >> 3] >> (lin & 7)) & 1:
+            return True
+    return False
+
+
+@njit(cache=True)
+def view_gains_bits(cand, yaw, t_lo, t_hi, targets, R_bc, t_bc, intr, max_range, res, inv_res, kmin, kmax, bits):
+    """:func:`view_gains` on a :func:`free_bits` set: the same tests, the same counts, ~2x faster.
+
+    Worth it when many walks share one map: the bit set costs one pass over the
+    allocated blocks, each walk step then one byte read. Before the exact walk a
+    sight line is sampled backwards from its target (``_blocked_near_target``):
+    most lines that fail are blocked a few voxels before their target, so the
+    forward walk (about 10 ns a step here, a serial dependency chain) is skipped
+    for them; the samples are independent of each other and cheaper.
+    """
+    nc = cand.shape[0]
+    out = np.zeros(nc, np.int64)
+    fx, fy, cx, cy, w, h = intr[0], intr[1], intr[2], intr[3], intr[4], intr[5]
+    k0, k1, k2 = kmin[0], kmin[1], kmin[2]
+    R0, R1, R2 = kmax[0] - k0, kmax[1] - k1, kmax[2] - k2
+    rwc = np.empty((3, 3))
+    for i in range(nc):
+        c = np.cos(yaw[i])
+        s = np.sin(yaw[i])
+        for a in range(3):
+            rwc[0, a] = c * R_bc[0, a] - s * R_bc[1, a]
+            rwc[1, a] = s * R_bc[0, a] + c * R_bc[1, a]
+            rwc[2, a] = R_bc[2, a]
+        ox = cand[i, 0] + c * t_bc[0] - s * t_bc[1]
+        oy = cand[i, 1] + s * t_bc[0] + c * t_bc[1]
+        oz = cand[i, 2] + t_bc[2]
+        g = 0
+        for j in range(t_lo[i], t_hi[i]):
+            rx = targets[j, 0] - ox
+            ry = targets[j, 1] - oy
+            rz = targets[j, 2] - oz
+            if rx * rx + ry * ry + rz * rz > max_range * max_range:
+                continue
+            pcx = rwc[0, 0] * rx + rwc[1, 0] * ry + rwc[2, 0] * rz
+            pcy = rwc[0, 1] * rx + rwc[1, 1] * ry + rwc[2, 1] * rz
+            pcz = rwc[0, 2] * rx + rwc[1, 2] * ry + rwc[2, 2] * rz
+            if pcz <= 1e-9:
+                continue
+            u = fx * pcx / pcz + cx
+            v = fy * pcy / pcz + cy
+            if u < -0.5 or u > w - 0.5 or v < -0.5 or v > h - 0.5:
+                continue
+            if _blocked_near_target(ox, oy, oz, targets[j, 0], targets[j, 1], targets[j, 2], res, inv_res, k0, k1,
+                                    k2, R0, R1, R2, bits, 12):
+                continue
+            if line_of_sight_bits(ox, oy, oz, targets[j, 0], targets[j, 1], targets[j, 2], res, inv_res, k0, k1, k2,
+                                  R0, R1, R2, bits):
+                g += 1
+        out[i] = g
+    return out

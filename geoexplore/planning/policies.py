@@ -50,27 +50,11 @@ from geoexplore.planning.snapshot import Path, PlanFailure, PlannerSnapshot, wra
 
 log = logging.getLogger(__name__)
 
+# visible gains walk a dense bit set of the domain's free voxels up to this size (32 MB), the map's
+# block hash beyond (a city-block Ω at 0.1 m)
+_MAX_BITSET_VOXELS = 2**28
+
 PlanResult = Path | VelocityCommand | PlanFailure
-
-_FACE_NEIGHBOURS = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]], dtype=np.int64)
-
-
-def _unique_keys(keys: np.ndarray) -> np.ndarray:
-    """Unique rows of (n, 3) int64 voxel keys, sorted by (x, y, z).
-
-    One 1-D sort of packed 21-bit fields: ``np.unique(axis=0)`` sorts rows as structured
-    values and was 30-100x slower on the ~10^5 neighbour keys of a frontier.
-    """
-    if len(keys) == 0:
-        return keys.reshape(0, 3)
-    lo = keys.min(axis=0)
-    span = keys.max(axis=0) - lo
-    if np.any(span >= 1 << 21):
-        return np.unique(keys, axis=0)
-    k = keys - lo
-    code = np.unique((k[:, 0] << 42) | (k[:, 1] << 21) | k[:, 2])
-    mask = (1 << 21) - 1
-    return np.stack([code >> 42, (code >> 21) & mask, code & mask], axis=1) + lo
 
 
 @runtime_checkable
@@ -534,9 +518,10 @@ class GainPlanner(FrontierPlanner):
         return left > 0 and left >= self.config.commit_fraction * self._target_size
 
     def candidates(self, snapshot: PlannerSnapshot) -> CandidateSet:
-        """As :meth:`FrontierPlanner.candidates`, with uncapped gains: a viewpoint's gain is scaled
-        by its cluster's size over the viewpoint layer's target sample (``gain_targets``) when the
-        cluster is bigger than that (the layer counts at most that many targets per cluster)."""
+        """As :meth:`FrontierPlanner.candidates`, with this policy's gains: the visible gain
+        (``gain_model="visible"``, :meth:`visible_gains`), or the viewpoint layer's gain scaled by
+        its cluster's size over the layer's target sample (``gain_targets``) when the cluster is
+        bigger than that (``gain_model="cluster"``; the layer counts at most that many targets)."""
         cs = super().candidates(snapshot)
         if not len(cs):
             return cs
@@ -553,15 +538,16 @@ class GainPlanner(FrontierPlanner):
         The targets are the unknown 6-neighbours inside Ω of every frontier voxel (at most
         ``visible_targets``, evenly in key order, the count scaled back to all of them); a target
         counts when it projects into the camera image within ``view_range`` and the ray to it
-        passes free voxels only (the viewpoint layer's kernel).
+        passes free voxels only (the viewpoint layer's walk, ``mapping.raycast``).
         """
         from geoexplore.geometry import ARDRONE_FRONT
         from geoexplore.geometry.transforms import T_BODY_CAM
-        from geoexplore.mapping.raycast import view_gains
+        from geoexplore.mapping import frontier_kernels as fk
+        from geoexplore.mapping import raycast as rc
 
         view = snapshot.map
         keys = [np.asarray(f.keys, dtype=np.int64).reshape(-1, 3) for f in snapshot.frontiers]
-        if not keys:
+        if not keys or len(cands) == 0:
             return np.zeros(len(cands))
         K = np.concatenate(keys)
         # Only a sample of ``visible_targets`` targets is ray cast, so a sample of the frontier voxels
@@ -569,19 +555,26 @@ class GainPlanner(FrontierPlanner):
         n_all = len(K)
         if n_all > 4 * self.config.visible_targets:
             K = K[np.linspace(0, n_all - 1, 4 * self.config.visible_targets).round().astype(np.int64)]
-        nb = _unique_keys((K[:, None, :] + _FACE_NEIGHBOURS[None]).reshape(-1, 3))
         res = float(view.resolution)
-        P = (nb + 0.5) * res
-        lo, hi = np.asarray(snapshot.omega.lo), np.asarray(snapshot.omega.hi)
-        inside = np.all((P > lo) & (P < hi), axis=1)
-        nb, P = nb[inside], P[inside]
-        P = P[view.state_at_keys(nb) == -1] if len(nb) else P
-        total = len(P) * (n_all / len(K))
-        if len(P) == 0:
+        lo = np.asarray(snapshot.omega.lo, dtype=np.float64)
+        hi = np.asarray(snapshot.omega.hi, dtype=np.float64)
+        # the distinct unknown neighbours inside Ω in (x, y, z) order: one kernel, then a sort of their codes
+        shape = view._kmax - view._kmin + 1
+        small = float(np.prod(shape.astype(np.float64))) <= _MAX_BITSET_VOXELS
+        seen = np.zeros((int(np.prod(shape)) + 7) >> 3 if small else 0, np.uint8)
+        code = fk.unknown_face_neighbours(np.ascontiguousarray(K), lo, hi, res, view._kmin, view._kmax, view._nb,
+                                          view._tkeys, view._tvals, view._blocks, seen)
+        code = np.sort(code) if small else np.unique(code)
+        nyz = int(shape[1] * shape[2])
+        nb = np.stack([code // nyz, (code // int(shape[2])) % int(shape[1]), code % int(shape[2])], axis=1)
+        nb += view._kmin
+        if len(nb) == 0:
             return np.zeros(len(cands))
+        total = len(nb) * (n_all / len(K))
         m = self.config.visible_targets
-        if len(P) > m:
-            P = P[np.linspace(0, len(P) - 1, m).round().astype(np.int64)]
+        if len(nb) > m:
+            nb = nb[np.linspace(0, len(nb) - 1, m).round().astype(np.int64)]
+        P = np.ascontiguousarray((nb + 0.5) * res)
         cam = self.config.camera or ARDRONE_FRONT
         Tbc = T_BODY_CAM
         intr = np.array([cam.fx, cam.fy, cam.cx, cam.cy, cam.width, cam.height], dtype=np.float64)
@@ -590,10 +583,16 @@ class GainPlanner(FrontierPlanner):
         rng_m = self.config.view_range
         if rng_m is None:  # the viewpoint layer's range in the built-in worlds: 5 m indoors, 10 m in a 60 m Ω
             rng_m = float(np.clip(0.25 * max(snapshot.omega.size[0], snapshot.omega.size[1]), 5.0, 10.0))
-        g = view_gains(np.ascontiguousarray(cands.position), np.ascontiguousarray(cands.yaw, dtype=np.float64),
-                       lo_t, hi_t, np.ascontiguousarray(P), np.ascontiguousarray(Tbc[:3, :3]),
-                       np.ascontiguousarray(Tbc[:3, 3]), intr, float(rng_m), res, 1.0 / res, view._kmin,
-                       view._kmax, view._nb, view._tkeys, view._tvals, view._blocks)
+        args = (np.ascontiguousarray(cands.position, dtype=np.float64),
+                np.ascontiguousarray(cands.yaw, dtype=np.float64), lo_t, hi_t, P,
+                np.ascontiguousarray(Tbc[:3, :3]), np.ascontiguousarray(Tbc[:3, 3]), intr, float(rng_m), res,
+                1.0 / res, view._kmin, view._kmax)
+        if small:
+            # one bit per voxel of the domain: every walk step is a byte read instead of a block hash
+            bits = rc.free_bits(view._bkeys, view._nblk, view._blocks, view._kmin, view._kmax, view._nb)
+            g = rc.view_gains_bits(*args, bits)
+        else:
+            g = rc.view_gains(*args, view._nb, view._tkeys, view._tvals, view._blocks)
         return g.astype(np.float64) * (total / len(P))
 
     def tour(self, snapshot: PlannerSnapshot, cands: CandidateSet) -> list[list[int]]:

@@ -19,6 +19,7 @@ path through the layered graph of viewpoints).
 from __future__ import annotations
 
 import numpy as np
+from numba import njit
 
 from geoexplore.errors import PlanningError
 from geoexplore.planning.snapshot import wrap_angle
@@ -123,15 +124,18 @@ def tour_length(D: np.ndarray, order) -> float:
     return float(D[nodes[:-1], nodes[1:]].sum())
 
 
+@njit(cache=True)
 def _held_karp(D: np.ndarray) -> np.ndarray:
-    """Exact open tour from node 0 over nodes 1..n (n small): dynamic programming over subsets."""
+    """Exact open tour from node 0 over nodes 1..n (n small): dynamic programming over subsets.
+
+    Ties go to the lowest index (the first minimum), as ``np.argmin`` would.
+    """
     n = D.shape[0] - 1
     full = 1 << n
     dp = np.full((full, n), np.inf)
     parent = np.full((full, n), -1, dtype=np.int64)
     for j in range(n):
         dp[1 << j, j] = D[0, j + 1]
-    C = D[1:, 1:]
     # masks in increasing order: every subset comes after its subsets
     for mask in range(1, full):
         if mask & (mask - 1) == 0:
@@ -141,64 +145,88 @@ def _held_karp(D: np.ndarray) -> np.ndarray:
             if not mask & bit:
                 continue
             prev = mask ^ bit
-            cand = dp[prev] + C[:, j]
-            i = int(np.argmin(cand))  # first minimum: ties by index
-            dp[mask, j], parent[mask, j] = cand[i], i
-    last = int(np.argmin(dp[full - 1]))
-    order, mask = [], full - 1
+            best, arg = dp[prev, 0] + D[1, j + 1], 0
+            for i in range(1, n):
+                c = dp[prev, i] + D[i + 1, j + 1]
+                if c < best:
+                    best, arg = c, i
+            dp[mask, j], parent[mask, j] = best, arg
+    last, best = 0, dp[full - 1, 0]
+    for j in range(1, n):
+        if dp[full - 1, j] < best:
+            last, best = j, dp[full - 1, j]
+    order = np.empty(n, dtype=np.int64)
+    mask = full - 1
+    q = n
     while last >= 0:
-        order.append(last)
-        nxt = int(parent[mask, last])
+        q -= 1
+        order[q] = last
+        nxt = parent[mask, last]
         mask ^= 1 << last
         last = nxt
-    return np.array(order[::-1], dtype=np.int64)
+    return order
 
 
+@njit(cache=True)
 def _nearest_neighbour(D: np.ndarray) -> np.ndarray:
+    """Greedy open tour from node 0: always the cheapest unvisited node next (ties: lowest index).
+
+    Returns (n,) int64 node numbers 1..n of ``D`` in visiting order.
+    """
     n = D.shape[0] - 1
-    left = np.ones(n + 1, dtype=bool)
+    left = np.ones(n + 1, dtype=np.bool_)
     left[0] = False
-    cur, out = 0, []
-    for _ in range(n):
-        row = np.where(left, D[cur], np.inf)
-        cur = int(np.argmin(row))
+    cur = 0
+    out = np.empty(n, dtype=np.int64)
+    for q in range(n):
+        best, arg = np.inf, -1
+        for j in range(1, n + 1):
+            if left[j] and D[cur, j] < best:
+                best, arg = D[cur, j], j
+        cur = arg
         left[cur] = False
-        out.append(cur)
-    return np.array(out, dtype=np.int64)
+        out[q] = cur
+    return out
 
 
+@njit(cache=True)
 def _improve(D: np.ndarray, nodes: np.ndarray, max_passes: int = 50) -> np.ndarray:
     """2-opt (segment reversal, asymmetric costs) and Or-opt (move a run of 1-3 nodes) on an open
-    path that starts at node 0, until no move shortens it by more than a tolerance."""
-    t = np.concatenate([[0], nodes])
-    m = len(t)
+    path that starts at node 0, until no move shortens it by more than a tolerance.
+
+    Each pass applies the best 2-opt move, then the first improving Or-opt move (shortest runs
+    first, earliest position, cheapest insertion, ties to the earliest). Compiled: the same moves
+    in numpy cost ~0.3 s for 60 clusters.
+    """
+    m = nodes.shape[0] + 1
+    t = np.empty(m, dtype=np.int64)
+    t[0] = 0
+    t[1:] = nodes
     eps = 1e-9
+    cf = np.zeros(m)
+    cb = np.zeros(m)
+    rest = np.empty(m, dtype=np.int64)
     for _ in range(max_passes):
         improved = False
-        # --- 2-opt: reverse t[i..k]; with asymmetric costs the reversed run's inner edges change too
-        fwd = D[t[:-1], t[1:]]  # fwd[q] = cost t[q] -> t[q+1]
-        bwd = D[t[1:], t[:-1]]  # bwd[q] = cost t[q+1] -> t[q]
-        cf = np.concatenate([[0.0], np.cumsum(fwd)])
-        cb = np.concatenate([[0.0], np.cumsum(bwd)])
-        best = (eps, None)
+        # --- 2-opt: reverse t[i..k]; with asymmetric costs the reversed run's inner edges change too.
+        # cf[q] / cb[q]: cost of t[0..q] walked forwards / backwards (prefix sums, left to right)
+        for q in range(m - 1):
+            cf[q + 1] = cf[q] + D[t[q], t[q + 1]]
+            cb[q + 1] = cb[q] + D[t[q + 1], t[q]]
+        best, bi, bk = eps, -1, -1
         for i in range(1, m - 1):
-            k = np.arange(i + 1, m)
-            inner_old = cf[k] - cf[i]
-            inner_new = cb[k] - cb[i]
             a = t[i - 1]
-            old = D[a, t[i]] + inner_old
-            new = D[a, t[k]] + inner_new
-            has_next = k < m - 1
-            nxt = t[np.minimum(k + 1, m - 1)]
-            old = old + np.where(has_next, D[t[k], nxt], 0.0)
-            new = new + np.where(has_next, D[t[i], nxt], 0.0)
-            gain = old - new
-            j = int(np.argmax(gain))
-            if gain[j] > best[0]:
-                best = (float(gain[j]), (i, int(k[j])))
-        if best[1] is not None:
-            i, k = best[1]
-            t[i:k + 1] = t[i:k + 1][::-1]
+            for k in range(i + 1, m):
+                old = D[a, t[i]] + (cf[k] - cf[i])
+                new = D[a, t[k]] + (cb[k] - cb[i])
+                if k < m - 1:
+                    old = old + D[t[k], t[k + 1]]
+                    new = new + D[t[i], t[k + 1]]
+                g = old - new
+                if g > best:
+                    best, bi, bk = g, i, k
+        if bi >= 0:
+            t[bi:bk + 1] = t[bi:bk + 1][::-1].copy()
             improved = True
         # --- Or-opt: move the run t[i..i+L-1] between two other consecutive nodes, keeping its direction
         for L in (1, 2, 3):
@@ -206,25 +234,39 @@ def _improve(D: np.ndarray, nodes: np.ndarray, max_passes: int = 50) -> np.ndarr
                 break
             done = False
             for i in range(1, m - L + 1):
-                run = t[i:i + L]
-                prev, after = t[i - 1], (t[i + L] if i + L < m else None)
-                removed = D[prev, run[0]] + (D[run[-1], after] - D[prev, after] if after is not None else 0.0)
-                rest = np.concatenate([t[:i], t[i + L:]])
-                # insert after rest[q] (q = 0..len(rest)-1), before rest[q+1] when there is one
-                a = rest
-                b = np.concatenate([rest[1:], [-1]])
-                ins = D[a, run[0]] + np.where(b >= 0, D[run[-1], np.maximum(b, 0)] - D[a, np.maximum(b, 0)], 0.0)
-                ins[i - 1] = np.inf  # the original place
-                q = int(np.argmin(ins))
-                if removed - ins[q] > eps:
-                    t = np.concatenate([rest[:q + 1], run, rest[q + 1:]])
+                r0, r1 = t[i], t[i + L - 1]
+                prev = t[i - 1]
+                removed = D[prev, r0]
+                if i + L < m:
+                    after = t[i + L]
+                    removed = removed + (D[r1, after] - D[prev, after])
+                nr = m - L
+                rest[:i] = t[:i]
+                rest[i:nr] = t[i + L:]
+                # insert after rest[q], before rest[q + 1] when there is one; q = i - 1 is the original place
+                bq, bins = -1, np.inf
+                for q in range(nr):
+                    if q == i - 1:
+                        continue
+                    a = rest[q]
+                    ins = D[a, r0]
+                    if q + 1 < nr:
+                        b = rest[q + 1]
+                        ins = ins + (D[r1, b] - D[a, b])
+                    if ins < bins:
+                        bq, bins = q, ins
+                if bq >= 0 and removed - bins > eps:
+                    run = t[i:i + L].copy()
+                    t[:bq + 1] = rest[:bq + 1]
+                    t[bq + 1:bq + 1 + L] = run
+                    t[bq + 1 + L:] = rest[bq + 1:nr]
                     improved = done = True
                     break
             if done:
                 break
         if not improved:
             break
-    return t[1:]
+    return t[1:].copy()
 
 
 def solve_open_tour(D, exact_max: int = 8) -> np.ndarray:
@@ -242,7 +284,7 @@ def solve_open_tour(D, exact_max: int = 8) -> np.ndarray:
     -------
     (n,) int64 permutation of 0..n-1 (node i + 1 of ``D`` is i), the order of the visits.
     """
-    D = np.asarray(D, dtype=np.float64)
+    D = np.ascontiguousarray(D, dtype=np.float64)
     if D.ndim != 2 or D.shape[0] != D.shape[1] or D.shape[0] < 1:
         raise PlanningError(f"D must be a square (n + 1, n + 1) matrix, got {D.shape}")
     if not np.isfinite(D).all() or (D < 0).any():
@@ -252,7 +294,7 @@ def solve_open_tour(D, exact_max: int = 8) -> np.ndarray:
         return np.arange(n, dtype=np.int64)
     if n <= exact_max:
         return _held_karp(D)  # already 0-based viewpoint indices
-    return _improve(D, _nearest_neighbour(D)).astype(np.int64) - 1
+    return _improve(D, _nearest_neighbour(D)) - 1
 
 
 def refine_viewpoints(start, start_yaw: float, layers, v_max: float = 1.5, yaw_rate_max: float = 1.0,

@@ -182,12 +182,3 @@ def test_policy_config_rejects_bad_tour_settings():
                {"min_gain_fraction": -0.1}, {"consistency": -1.0}, {"visible_targets": 0}):
         with pytest.raises(PlanningError):
             PolicyConfig(**kw)
-
-
-@settings(max_examples=60, deadline=None)
-@given(st.lists(st.tuples(st.integers(-3000, 3000), st.integers(-3000, 3000), st.integers(-50, 200)), max_size=200))
-def test_unique_keys_equals_numpy_unique_rows(rows):
-    from geoexplore.planning.policies import _unique_keys
-
-    K = np.array(rows, dtype=np.int64).reshape(-1, 3)
-    np.testing.assert_array_equal(_unique_keys(K), np.unique(K, axis=0))
