@@ -16,7 +16,6 @@ from geoexplore.slam.config import MappingConfig
 from geoexplore.slam.initializer import triangulate
 from geoexplore.slam.map import Keyframe, Map
 from geoexplore.slam.matching import TH_LOW, search_by_projection, search_for_triangulation
-from geoexplore.slam.tracking import gather_points
 
 log = logging.getLogger(__name__)
 
@@ -54,6 +53,9 @@ class LocalMapper:
         self.touched: set[int] = set()  # points whose observations changed: statistics updated once per keyframe
         self.last_ba_ms = 0.0
         self.n_keyframes_seen = 0
+        from geoexplore.slam import _kernels
+
+        _kernels.warm_up()  # numba's one-time load at start-up, not in the first tracked frame
 
     # --- 1. insert ---------------------------------------------------------------------------
     def process_keyframe(self, kf: Keyframe) -> None:
@@ -153,11 +155,12 @@ class LocalMapper:
         return created
 
     def _median_depth(self, kf: Keyframe) -> float:
-        ids = kf.point_ids[kf.point_ids >= 0].tolist()
-        pts = [self.map.points[i].xyz for i in ids if i in self.map.points]
-        if not pts:
+        ids = kf.point_ids[kf.point_ids >= 0]
+        ids = ids[np.fromiter(map(self.map.points.__contains__, ids.tolist()), bool, len(ids))]
+        if len(ids) == 0:
             return float("nan")
-        z = np.asarray(pts) @ kf.T_cam_world[2, :3] + kf.T_cam_world[2, 3]
+        (xyz,) = self.map.gather(ids, "xyz")
+        z = xyz @ kf.T_cam_world[2, :3] + kf.T_cam_world[2, 3]
         return float(np.median(z))
 
     # --- 4. fuse duplicates ------------------------------------------------------------------
@@ -174,8 +177,8 @@ class LocalMapper:
             cand = [p for p in pids if p in pts and nb.id not in pts[p].observations]
             if not cand:
                 continue
-            cand_pts = [pts[p] for p in cand]
-            (xyz,) = gather_points(cand_pts, "xyz")
+            cand_ids = np.array(cand, np.int64)
+            (xyz,) = m.gather(cand_ids, "xyz")
             T = nb.T_cam_world
             pc = xyz @ T[:3, :3].T + T[:3, 3]
             z = pc[:, 2]
@@ -185,8 +188,7 @@ class LocalMapper:
             front = np.flatnonzero(z > 0)
             if len(front) == 0:
                 continue
-            normal, dmax, dmin = gather_points([cand_pts[i] for i in front.tolist()], "normal", "max_distance",
-                                               "min_distance")
+            normal, dmax, dmin = m.gather(cand_ids[front], "normal", "max_distance", "min_distance")
             po = xyz[front] - nb.center
             dist = np.linalg.norm(po, axis=1)
             ok = (dist >= 0.8 * dmin) & (dist <= 1.2 * dmax)
@@ -196,7 +198,7 @@ class LocalMapper:
                 continue
             f = nb.features
             lv = m.predict_levels(dist[ok], dmax[ok])
-            (desc_vi,) = gather_points([cand_pts[i] for i in vi.tolist()], "descriptor")
+            (desc_vi,) = m.gather(cand_ids[vi], "descriptor")
             q, c = search_by_projection(uv[vi], desc_vi, lv, f.uv_un, f.descriptors, f.levels,
                                         3.0 * f.scale_factor**lv, max_dist=TH_LOW, ratio=1.0, level_window=(-1, 1))
             for qq, cc in zip(q.tolist(), c.tolist()):
@@ -234,13 +236,12 @@ class LocalMapper:
             point_ids.update(p for p in k.point_ids[k.point_ids >= 0].tolist() if p in m.points)
         if not point_ids:
             return None
-        fixed_counts: dict[int, int] = {}
-        obs = []
-        for p in point_ids:
-            mp = m.points[p]
-            for kid in mp.observations:
-                if kid not in local_ids and kid in m.keyframes:
-                    fixed_counts[kid] = fixed_counts.get(kid, 0) + 1
+        # every observation of the local points as flat arrays, in the order of the point set
+        plist = list(point_ids)
+        owner, obs_kid, obs_kp = m._observation_arrays([m.points[p] for p in plist])
+        outside = ~np.isin(obs_kid, np.fromiter(local_ids, np.int64, len(local_ids)))
+        out_k, out_n = np.unique(obs_kid[outside], return_counts=True)
+        fixed_counts = dict(zip(out_k.tolist(), out_n.tolist()))
         # ORB-SLAM fixes every keyframe outside the window that sees a local point; bounding their
         # number keeps the factor count (and the Python cost of building it) predictable.
         fixed_ids = sorted(fixed_counts, key=lambda k: (-fixed_counts[k], k))[: self.cfg.ba_window]
@@ -254,12 +255,17 @@ class LocalMapper:
         if 0 in local_ids and 0 not in fixed_ids:
             fixed_ids.append(0)  # the first keyframe defines the SLAM world frame
         all_ids = local_ids | set(fixed_ids)
-        for p in point_ids:
-            mp = m.points[p]
-            for kid, idx in mp.observations.items():
-                if kid in all_ids:
-                    f = m.keyframes[kid].features
-                    obs.append((kid, p, f.uv_un[idx, 0], f.uv_un[idx, 1], f.levels[idx]))
+        use = np.isin(obs_kid, np.fromiter(all_ids, np.int64, len(all_ids)))
+        obs_kid, obs_kp = obs_kid[use], obs_kp[use]
+        # rows (kf_id, pt_id, u, v, level), as the backend reads them (float64)
+        obs = np.empty((len(obs_kid), 5))
+        obs[:, 0] = obs_kid
+        obs[:, 1] = np.asarray(plist, np.int64)[owner[use]]
+        for k in np.unique(obs_kid).tolist():
+            sel = obs_kid == k
+            f = m.keyframes[k].features
+            obs[sel, 2:4] = f.uv_un[obs_kp[sel]]
+            obs[sel, 4] = f.levels[obs_kp[sel]]
         poses = {k: m.keyframes[k].T_cam_world for k in all_ids}
         xyz = {p: m.points[p].xyz for p in point_ids}
         t0 = time.perf_counter()

@@ -35,18 +35,25 @@ class MapPoint:
         Times predicted in view / times matched by tracking.
     first_kf : int
         Keyframe that created the point.
+
+    Notes
+    -----
+    The five geometry attributes are properties: assigning one marks the point's row of its
+    map's :class:`PointTable` stale, so the map's bulk arrays never disagree with the object.
+    Assign new arrays; do not modify them in place (the table would not see it).
     """
 
-    __slots__ = ("id", "xyz", "descriptor", "normal", "min_distance", "max_distance", "observations",
-                 "visible", "found", "first_kf", "bad", "ref_kf")
+    __slots__ = ("id", "_xyz", "_descriptor", "_normal", "_min_distance", "_max_distance", "observations",
+                 "visible", "found", "first_kf", "bad", "ref_kf", "_table")
 
     def __init__(self, pid: int, xyz, descriptor, first_kf: int):
         self.id = pid
-        self.xyz = np.asarray(xyz, np.float64).reshape(3).copy()
-        self.descriptor = np.asarray(descriptor, np.uint8).copy()
-        self.normal = np.zeros(3)
-        self.min_distance = 0.0
-        self.max_distance = np.inf
+        self._table = None
+        self._xyz = np.asarray(xyz, np.float64).reshape(3).copy()
+        self._descriptor = np.asarray(descriptor, np.uint8).copy()
+        self._normal = np.zeros(3)
+        self._min_distance = 0.0
+        self._max_distance = np.inf
         self.observations: dict[int, int] = {}
         self.visible = 1
         self.found = 1
@@ -54,9 +61,121 @@ class MapPoint:
         self.ref_kf = first_kf
         self.bad = False
 
+    def _stale(self) -> None:
+        t = self._table
+        if t is not None and self.id < len(t.valid):
+            t.valid[self.id] = False
+
+    @property
+    def xyz(self) -> np.ndarray:
+        return self._xyz
+
+    @xyz.setter
+    def xyz(self, value) -> None:
+        self._xyz = value
+        self._stale()
+
+    @property
+    def descriptor(self) -> np.ndarray:
+        return self._descriptor
+
+    @descriptor.setter
+    def descriptor(self, value) -> None:
+        self._descriptor = value
+        self._stale()
+
+    @property
+    def normal(self) -> np.ndarray:
+        return self._normal
+
+    @normal.setter
+    def normal(self, value) -> None:
+        self._normal = value
+        self._stale()
+
+    @property
+    def min_distance(self) -> float:
+        return self._min_distance
+
+    @min_distance.setter
+    def min_distance(self, value) -> None:
+        self._min_distance = value
+        self._stale()
+
+    @property
+    def max_distance(self) -> float:
+        return self._max_distance
+
+    @max_distance.setter
+    def max_distance(self, value) -> None:
+        self._max_distance = value
+        self._stale()
+
     @property
     def found_ratio(self) -> float:
         return self.found / max(self.visible, 1)
+
+
+class PointTable:
+    """The map points' geometry as arrays indexed by point id, refreshed lazily from the objects.
+
+    Tracking reads the same few thousand local points every frame while the map changes only
+    at keyframes: gathering their attributes by fancy indexing here instead of from thousands
+    of small per-point arrays is what makes the projection searches cheap. A row is refilled
+    from its :class:`MapPoint` when the point's attributes were assigned since (the property
+    setters clear ``valid``) or when the point was never read, so points put into
+    ``Map.points`` by hand (``map_io``) are picked up too.
+
+    Attributes
+    ----------
+    xyz, normal : (cap, 3) float64
+    descriptor : (cap, 32) uint8
+    max_distance, min_distance : (cap,) float64
+    valid : (cap,) bool
+        Row ``i`` holds point ``i``'s current values.
+    """
+
+    FIELDS = ("xyz", "descriptor", "normal", "max_distance", "min_distance")
+
+    def __init__(self):
+        self.xyz = np.zeros((0, 3))
+        self.descriptor = np.zeros((0, 32), np.uint8)
+        self.normal = np.zeros((0, 3))
+        self.max_distance = np.zeros(0)
+        self.min_distance = np.zeros(0)
+        self.valid = np.zeros(0, bool)
+
+    def _grow(self, n: int) -> None:
+        cap = max(n, 2 * len(self.valid), 1024)
+        for name in self.FIELDS:
+            old = getattr(self, name)
+            new = np.zeros((cap,) + old.shape[1:], old.dtype)
+            new[: len(old)] = old
+            setattr(self, name, new)
+        valid = np.zeros(cap, bool)
+        valid[: len(self.valid)] = self.valid
+        self.valid = valid
+
+    def refresh(self, ids: np.ndarray, points: dict) -> None:
+        """Make the rows of ``ids`` (points present in ``points``) current."""
+        if len(ids) == 0:
+            return
+        if int(ids.max()) >= len(self.valid):
+            self._grow(int(ids.max()) + 1)
+        stale = ids[~self.valid[ids]]
+        if len(stale) == 0:
+            return
+        stale = np.unique(stale)
+        pts = list(map(points.__getitem__, stale.tolist()))
+        n = len(pts)
+        for mp in pts:
+            mp._table = self
+        self.xyz[stale] = np.concatenate([mp._xyz for mp in pts]).reshape(n, 3)
+        self.descriptor[stale] = np.concatenate([mp._descriptor for mp in pts]).reshape(n, 32)
+        self.normal[stale] = np.concatenate([mp._normal for mp in pts]).reshape(n, 3)
+        self.max_distance[stale] = np.fromiter([mp._max_distance for mp in pts], np.float64, n)
+        self.min_distance[stale] = np.fromiter([mp._min_distance for mp in pts], np.float64, n)
+        self.valid[stale] = True
 
 
 class Keyframe:
@@ -150,6 +269,7 @@ class Map:
         self.min_shared = covisibility_min_shared
         self._next_kf = 0
         self._next_pt = 0
+        self.table = PointTable()
 
     # --- creation ----------------------------------------------------------------------------
     def add_keyframe(self, timestamp: float, T_cam_world, features: OrbFeatures) -> Keyframe:
@@ -257,37 +377,103 @@ class Map:
         elif len(obs) == 1:
             mp.descriptor = obs[0][0].features.descriptors[obs[0][1]].copy()
 
+    def gather(self, ids, *fields: str) -> list:
+        """Arrays of point attributes by id, in the order of ``ids`` (all must be in ``points``).
+
+        ``fields`` among ``"xyz"`` (n, 3) float64, ``"descriptor"`` (n, 32) uint8, ``"normal"``
+        (n, 3) float64, ``"max_distance"`` and ``"min_distance"`` (n,) float64: copies of the
+        objects' values, read from the :class:`PointTable`.
+        """
+        ids = np.asarray(ids, np.int64).reshape(-1)
+        t = self.table
+        t.refresh(ids, self.points)
+        return [getattr(t, name)[ids] for name in fields]
+
+    def _observation_arrays(self, pts: list):
+        """Flat observations of ``pts`` whose keyframe exists, point by point in dict order.
+
+        Returns
+        -------
+        owner : (m,) intp
+            Index into ``pts``.
+        kid, kp : (m,) int64
+            Keyframe id and keypoint index.
+        """
+        kfs = self.keyframes
+        counts = np.fromiter(map(len, (mp.observations for mp in pts)), np.intp, len(pts))
+        total = int(counts.sum())
+        kid = np.fromiter(chain.from_iterable(mp.observations for mp in pts), np.int64, total)
+        kp = np.fromiter(chain.from_iterable(mp.observations.values() for mp in pts), np.int64, total)
+        owner = np.repeat(np.arange(len(pts)), counts)
+        if total and len(kfs) and int(kid.max()) >= 0:
+            present = np.zeros(max(int(kid.max()), max(kfs)) + 1, bool)
+            present[list(kfs)] = True
+            keep = present[kid]
+        else:
+            keep = np.zeros(total, bool)
+        if not keep.all():
+            owner, kid, kp = owner[keep], kid[keep], kp[keep]
+        return owner, kid, kp
+
+    def _centers_by_id(self) -> np.ndarray:
+        """(max id + 1, 3) camera centres indexed by keyframe id (rows of absent ids are zero)."""
+        kfs = self.keyframes
+        C = np.zeros((max(kfs, default=-1) + 1, 3))
+        for k, kf in kfs.items():
+            C[k] = kf._center
+        return C
+
     def update_points_geometry(self, ids) -> None:
-        """Vectorised normal and scale-invariance range of many points (after a bundle adjustment)."""
+        """Vectorised normal and scale-invariance range of many points (after a bundle adjustment).
+
+        The same arithmetic as :meth:`update_point`, in one pass over the observations: the
+        normal is the normalised sum of the unit directions from the observing centres, the
+        range comes from the distance to the reference keyframe and its keypoint's level.
+        """
         pts = [self.points[i] for i in ids if i in self.points]
         if not pts:
             return
         kfs = self.keyframes
-        owner, centers = [], []
-        for n, mp in enumerate(pts):
-            for k in mp.observations:
-                kf = kfs.get(k)
-                if kf is not None:
-                    owner.append(n)
-                    centers.append(kf._center)
-        if not owner:
+        owner, kid, kp = self._observation_arrays(pts)
+        if len(owner) == 0:
             return
-        owner = np.asarray(owner)
-        xyz = np.array([mp.xyz for mp in pts])
-        dirs = xyz[owner] - np.asarray(centers)
+        C = self._centers_by_id()
+        pid = np.fromiter([mp.id for mp in pts], np.int64, len(pts))
+        (xyz,) = self.gather(pid, "xyz")
+        dirs = xyz[owner] - C[kid]
         dirs /= np.maximum(np.sqrt((dirs * dirs).sum(1)), 1e-12)[:, None]
         acc = np.zeros((len(pts), 3))
         np.add.at(acc, owner, dirs)
         acc /= np.maximum(np.sqrt((acc * acc).sum(1)), 1e-12)[:, None]
+        # the reference keyframe's observation: a point whose reference no longer sees it keeps its range
+        ref = np.fromiter([mp.ref_kf for mp in pts], np.int64, len(pts))
+        ref_obs = ref[owner] == kid
+        has_ref = np.zeros(len(pts), bool)
+        has_ref[owner[ref_obs]] = True
+        ref_kp = np.zeros(len(pts), np.int64)
+        ref_kp[owner[ref_obs]] = kp[ref_obs]
+        lv = np.zeros(len(pts), np.int64)
+        for k in np.unique(ref[has_ref]).tolist():
+            sel = has_ref & (ref == k)
+            lv[sel] = kfs[k].features.levels[ref_kp[sel]]
+        sf_pow = np.array([self.scale_factor**level for level in range(max(self.n_levels, int(lv.max()) + 1))])
+        d = xyz - C[np.where(has_ref, ref, 0)]
+        dmax = np.sqrt((d * d).sum(1)) * sf_pow[lv]
+        dmin = dmax / self.scale_factor ** (self.n_levels - 1)
+        hr = has_ref.tolist()
+        dmax_l, dmin_l = dmax.tolist(), dmin.tolist()
         for n, mp in enumerate(pts):
-            mp.normal = acc[n]
-            ref = kfs.get(mp.ref_kf)
-            if ref is None or ref.id not in mp.observations:
-                continue
-            d = mp.xyz - ref._center
-            level = int(ref.features.levels[mp.observations[ref.id]])
-            mp.max_distance = float(np.sqrt(d @ d)) * self.scale_factor**level
-            mp.min_distance = mp.max_distance / self.scale_factor ** (self.n_levels - 1)
+            mp._normal = acc[n]
+            if hr[n]:
+                mp._max_distance = dmax_l[n]
+                mp._min_distance = dmin_l[n]
+            mp._table = self.table
+        # the table's rows take the new values directly (the objects were written behind the setters)
+        t = self.table
+        t.refresh(pid, self.points)
+        t.normal[pid] = acc
+        t.max_distance[pid[has_ref]] = dmax[has_ref]
+        t.min_distance[pid[has_ref]] = dmin[has_ref]
 
     def update_points(self, ids) -> None:
         """:meth:`update_point` for many points at once (vectorised descriptors and geometry).
@@ -299,26 +485,36 @@ class Map:
         pts = [self.points[i] for i in ids if i in self.points]
         if not pts:
             return
-        self.update_points_geometry([p.id for p in pts])
+        pid = np.fromiter([mp.id for mp in pts], np.int64, len(pts))
+        self.update_points_geometry(pid.tolist())
         kfs = self.keyframes
-        obs_desc = []
-        for mp in pts:
-            obs_desc.append([kfs[k].features.descriptors[i] for k, i in mp.observations.items() if k in kfs])
-        counts = np.array([len(d) for d in obs_desc])
+        owner, kid, kp = self._observation_arrays(pts)
+        # the observations' descriptors, fetched one keyframe at a time
+        flat = np.empty((len(owner), 32), np.uint8)
+        for k in np.unique(kid).tolist():
+            sel = kid == k
+            flat[sel] = kfs[k].features.descriptors[kp[sel]]
+        counts = np.bincount(owner, minlength=len(pts))
+        start = np.concatenate([[0], np.cumsum(counts)[:-1]])
+        chosen = np.zeros(len(pts), np.int64)
         # one exact (n_k, k, k) Hamming block per observation count k: no padding, no NaN medians
         for k in np.unique(counts).tolist():
-            if k == 0:
-                continue
-            sel = np.flatnonzero(counts == k)
-            D = np.array([obs_desc[j] for j in sel.tolist()], np.uint8).reshape(len(sel), k, 32)
             if k <= 2:
-                best = np.zeros(len(sel), np.intp)  # ORB-SLAM keeps the first with fewer than 3 observations
-            else:
-                words = D.view(np.uint64)  # (n_k, k, 4)
-                H = np.bitwise_count(words[:, :, None, :] ^ words[:, None, :, :]).sum(-1)
-                best = np.argmin(np.median(H, axis=2), axis=1)
-            for j, bj in zip(sel.tolist(), best.tolist()):
-                pts[j].descriptor = obs_desc[j][bj].copy()
+                continue  # ORB-SLAM keeps the first with fewer than 3 observations
+            sel = np.flatnonzero(counts == k)
+            D = flat[start[sel][:, None] + np.arange(k)]  # (n_k, k, 32)
+            words = D.view(np.uint64)  # (n_k, k, 4)
+            H = np.bitwise_count(words[:, :, None, :] ^ words[:, None, :, :]).sum(-1)
+            chosen[sel] = np.argmin(np.median(H, axis=2), axis=1)
+        has = counts > 0
+        rows = (start + chosen)[has]
+        desc = flat[rows]
+        sel_pts = np.flatnonzero(has).tolist()
+        for r, j in enumerate(sel_pts):
+            pts[j]._descriptor = desc[r].copy()
+        t = self.table
+        t.refresh(pid, self.points)
+        t.descriptor[pid[has]] = desc
 
     def predict_levels(self, dist: np.ndarray, max_distance: np.ndarray) -> np.ndarray:
         """Pyramid level a point at ``dist`` should be seen at (ORB-SLAM ``PredictScale``)."""

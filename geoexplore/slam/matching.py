@@ -1,11 +1,11 @@
 """Descriptor matching for the ORB front end (ORB-SLAM ``ORBmatcher`` thresholds).
 
 All functions work on arrays and return index pairs ``(i, j)`` as two (m,) intp arrays.
-Hamming distances come from OpenCV's brute-force matcher (full masked searches) or
-from ``numpy.bitwise_count`` on 64-bit words (candidate pairs from a window search).
+Hamming distances come from OpenCV's brute-force matcher (full searches), from
+``numpy.bitwise_count`` on 64-bit words, or from the numba kernels in :mod:`geoexplore.slam._kernels`
+(window search, triangulation search), which return exactly the matches of the tree / masked-matcher
+code they replaced, ties included (tests/slam/test_kernels.py pins them against it).
 """
-
-import itertools
 
 import numpy as np
 
@@ -13,6 +13,8 @@ import numpy as np
 TH_HIGH = 100
 TH_LOW = 50
 HISTO_LENGTH = 30
+# grid cell of the projection-search kernel, pixels (search radii are 3-60 px)
+_CELL_PX = 16.0
 
 
 def hamming_pairs(d1: np.ndarray, d2: np.ndarray) -> np.ndarray:
@@ -57,21 +59,6 @@ def _order_by(major: np.ndarray, dist: np.ndarray) -> np.ndarray:
         key = np.asarray(major, np.int64) * 257 + dist.astype(np.int64)
         return np.argsort(key, kind="stable")
     return np.lexsort((dist, major))
-
-
-def _best_two(q: np.ndarray, c: np.ndarray, dist: np.ndarray, n_q: int):
-    """Per query: best candidate, its distance, and the second-best distance (inf when none)."""
-    order = _order_by(q, dist)
-    q, c, dist = q[order], c[order], dist[order]
-    first = np.r_[True, q[1:] != q[:-1]]
-    fi = np.flatnonzero(first)
-    best_q, best_c, best_d = q[fi], c[fi], dist[fi]
-    second = np.full(len(fi), np.inf)
-    nxt = fi + 1
-    has2 = nxt < len(q)
-    has2[has2] = q[nxt[has2]] == q[fi[has2]]
-    second[has2] = dist[fi[has2] + 1]
-    return best_q, best_c, best_d, second
 
 
 def _unique_targets(qi, ti, d):
@@ -121,38 +108,35 @@ def search_by_projection(proj_uv, proj_desc, proj_level, frame_uv, frame_desc, f
         Map point index and frame keypoint index of each match, unique in ``fi``.
     """
     n = len(proj_uv)
-    if n == 0 or len(frame_uv) == 0:
+    m = len(frame_uv)
+    if n == 0 or m == 0:
         e = np.zeros(0, np.intp)
         return e, e.copy()
     if tree is None:
         from scipy.spatial import cKDTree
 
         tree = cKDTree(frame_uv)
-    r = np.broadcast_to(np.asarray(radius, dtype=np.float64), (n,))
-    lists = tree.query_ball_point(proj_uv, r, return_sorted=False)
-    lens = np.fromiter(map(len, lists), dtype=np.intp, count=n)
-    if lens.sum() == 0:
-        e = np.zeros(0, np.intp)
-        return e, e.copy()
-    q = np.repeat(np.arange(n), lens)
-    c = np.fromiter(itertools.chain.from_iterable(lists), dtype=np.intp, count=int(lens.sum()))
-    lvl = frame_levels[c]
-    pl = np.asarray(proj_level)[q]
-    ok = (lvl >= pl + level_window[0]) & (lvl <= pl + level_window[1])
-    if frame_taken is not None:
-        ok &= ~frame_taken[c]
-    q, c = q[ok], c[ok]
-    if len(q) == 0:
-        return q, c
-    d = hamming_pairs(proj_desc[q], frame_desc[c]).astype(np.float64)
-    bq, bc, bd, sd = _best_two(q, c, d, n)
-    keep = (bd <= max_dist) & ~(bd > ratio * sd)
-    bq, bc, bd = bq[keep], bc[keep], bd[keep]
-    bq, bc, bd = _unique_targets(bq, bc, bd)
+    from geoexplore.slam import _kernels
+
+    # ties between equal Hamming distances go to the keypoint listed first by the tree's
+    # query_ball_point, i.e. the earlier one in tree.indices (see _kernels)
+    rank = np.empty(m, np.int64)
+    rank[tree.indices] = np.arange(m)
+    r = np.ascontiguousarray(np.broadcast_to(np.asarray(radius, dtype=np.float64), (n,)))
+    taken = np.zeros(m, bool) if frame_taken is None else np.ascontiguousarray(frame_taken, bool)
+    bq, bc = _kernels.projection_search(
+        np.ascontiguousarray(proj_uv, np.float64), _words(proj_desc), np.ascontiguousarray(proj_level, np.int64), r,
+        np.ascontiguousarray(frame_uv, np.float64), _words(frame_desc), np.ascontiguousarray(frame_levels, np.int64),
+        rank, taken, int(level_window[0]), int(level_window[1]), float(max_dist), float(ratio), _CELL_PX)
     if angles is not None and len(bq):
         rc = rotation_consistent(angles[0][bq], angles[1][bc])
         bq, bc = bq[rc], bc[rc]
     return bq.astype(np.intp), bc.astype(np.intp)
+
+
+def _words(desc: np.ndarray) -> np.ndarray:
+    """(n, 32) uint8 descriptors as (n, 4) uint64 words."""
+    return np.ascontiguousarray(desc, np.uint8).reshape(-1, 32).view(np.uint64)
 
 
 def match_masked(desc1, desc2, mask=None, max_dist=TH_LOW, ratio=0.9):
@@ -281,13 +265,21 @@ def search_for_triangulation(f1, f2, free1, free2, F21, epipole2=None, scale_fac
     e = np.zeros(0, np.intp)
     if len(a) == 0 or len(b) < 2:
         return e, e.copy()
+    from geoexplore.slam import _kernels
+
     sig2 = (scale_factor ** (2 * f2.levels[b])).astype(np.float64)
-    mask = epipolar_distance_sq(F21, f1.uv_un[a], f2.uv_un[b]) < 3.84 * sig2[None, :]
-    mask &= np.abs(f1.levels[a][:, None] - f2.levels[b][None, :]) <= 1
+    x1 = np.c_[f1.uv_un[a], np.ones(len(a))]
+    lines = x1 @ F21.T  # (n1, 3): a, b, c, as in epipolar_distance_sq
     if epipole2 is not None:
         de = ((f2.uv_un[b] - np.asarray(epipole2)[None]) ** 2).sum(1)
-        mask &= (de >= 100.0 * scale_factor ** f2.levels[b])[None, :]  # ORB-SLAM: dist^2 < 100 * scale rejected
-    i1, i2, _ = match_masked(f1.descriptors[a], f2.descriptors[b], mask, max_dist=max_dist, ratio=ratio)
+        epi_ok = de >= 100.0 * scale_factor ** f2.levels[b]  # ORB-SLAM: dist^2 < 100 * scale rejected
+    else:
+        epi_ok = np.ones(len(b), bool)
+    # the epipolar, level and epipole masks and the k=2 masked matcher in one pass (same matches)
+    i1, i2 = _kernels.triangulation_search(
+        np.ascontiguousarray(lines, np.float64), np.ascontiguousarray(f2.uv_un[b], np.float64), 3.84 * sig2,
+        f1.levels[a].astype(np.int64), f2.levels[b].astype(np.int64), epi_ok, _words(f1.descriptors[a]),
+        _words(f2.descriptors[b]), float(max_dist), float(ratio))
     i1, i2 = a[i1], b[i2]
     if check_orientation and len(i1):
         rc = rotation_consistent(f1.angles[i1], f2.angles[i2])

@@ -134,6 +134,11 @@ def gather_points(points: list, *fields: str):
     return out
 
 
+def _alive(map_: Map, pids: np.ndarray) -> np.ndarray:
+    """(n,) bool: which point ids are still in the map."""
+    return np.fromiter(map(map_.points.__contains__, pids.tolist()), bool, len(pids))
+
+
 def optimize_frame_pose(frame: Frame, map_: Map, K: np.ndarray, T_init: np.ndarray, cfg: TrackingConfig,
                         min_inliers: int = 10, rounds: int | None = None):
     """Pose-only optimisation of ``frame`` over its matches; marks outliers and drops them.
@@ -144,12 +149,12 @@ def optimize_frame_pose(frame: Frame, map_: Map, K: np.ndarray, T_init: np.ndarr
     """
     idx = frame.matched()
     pids = frame.point_ids[idx]
-    keep = np.array([p in map_.points for p in pids.tolist()], bool) if len(pids) else np.zeros(0, bool)
+    keep = _alive(map_, pids)
     frame.point_ids[idx[~keep]] = -1
     idx, pids = idx[keep], pids[keep]
     if len(idx) < min_inliers:
         return backend.PoseOptResult(T_init, np.zeros(len(idx), bool), 0, False, f"{len(idx)} matches")
-    xyz = np.array([map_.points[p].xyz for p in pids.tolist()])
+    (xyz,) = map_.gather(pids, "xyz")
     f = frame.features
     T_init = orthonormalized(np.asarray(T_init, np.float64))
     rounds = cfg.pose_rounds if rounds is None else rounds
@@ -175,17 +180,13 @@ def track_with_motion_model(frame: Frame, last: Frame, velocity: np.ndarray, map
     T_pred = velocity @ last.T_cam_world
     idx = np.flatnonzero((last.point_ids >= 0) & ~last.outlier)
     pids = last.point_ids[idx]
-    alive = np.array([p in map_.points for p in pids.tolist()], bool) if len(pids) else np.zeros(0, bool)
+    alive = _alive(map_, pids)
     idx, pids = idx[alive], pids[alive]
     if len(pids) < cfg.min_motion_matches:
         return backend.PoseOptResult(T_pred, np.zeros(0, bool), 0, False, "too few points in the last frame")
-    pts = list(map(map_.points.__getitem__, pids.tolist()))
-    (xyz,) = gather_points(pts, "xyz")
+    xyz, desc = map_.gather(pids, "xyz", "descriptor")
     uv, z = project(T_pred, xyz, K)
     vis = (z > 0) & bounds.contains(uv)
-    desc = np.zeros((len(pts), 32), np.uint8)
-    vis_i = np.flatnonzero(vis)
-    (desc[vis_i],) = gather_points([pts[i] for i in vis_i.tolist()], "descriptor")
     lv = last.features.levels[idx]
     f = frame.features
     scale = f.scale_factor ** lv
@@ -279,19 +280,18 @@ def search_local_points(frame: Frame, kfs: list, map_: Map, K, bounds: ImageBoun
     ordered = allp[np.sort(first)]
     ordered = ordered[~np.isin(ordered, frame.point_ids[frame.point_ids >= 0])]
     pts = map_.points
-    cand = [pts[p] for p in ordered.tolist() if p in pts]
-    if not cand:
+    cand = ordered[_alive(map_, ordered)]
+    if len(cand) == 0:
         return 0
     # frustum test in two stages: in front and inside the image from the positions alone, then the
     # distance range and viewing angle on those (ORB-SLAM isInFrustum)
-    (xyz,) = gather_points(cand, "xyz")
+    (xyz,) = map_.gather(cand, "xyz")
     T = frame.T_cam_world
     uv, z = project(T, xyz, K)
     inside = np.flatnonzero((z > 0) & bounds.contains(uv))
     if len(inside) == 0:
         return 0
-    sub = [cand[i] for i in inside.tolist()]
-    normal, dmax, dmin = gather_points(sub, "normal", "max_distance", "min_distance")
+    normal, dmax, dmin = map_.gather(cand[inside], "normal", "max_distance", "min_distance")
     center = -T[:3, :3].T @ T[:3, 3]
     po = xyz[inside] - center
     dist = np.linalg.norm(po, axis=1)
@@ -300,17 +300,17 @@ def search_local_points(frame: Frame, kfs: list, map_: Map, K, bounds: ImageBoun
     if not ok.any():
         return 0
     vi = inside[ok]
-    for mp in [sub[i] for i in np.flatnonzero(ok).tolist()]:
+    for mp in map(pts.__getitem__, cand[vi].tolist()):
         mp.visible += 1
     dist, dmax, view_cos = dist[ok], dmax[ok], view_cos[ok]
-    (desc_vi,) = gather_points([cand[i] for i in vi.tolist()], "descriptor")
+    (desc_vi,) = map_.gather(cand[vi], "descriptor")
     lv = map_.predict_levels(dist, dmax)
     f = frame.features
     r = np.where(view_cos > 0.998, 2.5, 4.0) * th * f.scale_factor ** lv
     taken_kp = frame.point_ids >= 0
     q, c = search_by_projection(uv[vi], desc_vi, lv, f.uv_un, f.descriptors, f.levels, r, tree=frame.tree,
                                 max_dist=TH_HIGH, ratio=0.8, level_window=(-1, 0), frame_taken=taken_kp)
-    frame.point_ids[c] = np.fromiter((cand[i].id for i in vi[q].tolist()), np.int64, len(q))
+    frame.point_ids[c] = cand[vi[q]]
     return int(len(q))
 
 
