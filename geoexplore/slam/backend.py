@@ -491,7 +491,7 @@ def local_bundle_adjust(
         Keyframes kept constant (ORB-SLAM: those that see local points but are not local).
     point_xyz : dict[int, (3,)]
         World positions of the local map points.
-    observations : list of (kf_id, pt_id, u, v, level)
+    observations : (n, 5) array-like or list of (kf_id, pt_id, u, v, level)
         Undistorted keypoint pixels and their pyramid level.
     K : (3, 3)
     iterations, chi2, scale_factor, huber_delta, first_pass_iterations
