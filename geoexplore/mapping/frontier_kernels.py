@@ -69,6 +69,24 @@ def _gdel(x, y, z, nbx, nby, bidx, lab, bcount, fstack, meta):
         meta[2] += 1
 
 
+@njit(cache=True, inline="always")
+def _face_step(x, y, z, j):
+    """Face neighbour ``j`` (0..5: +x, -x, +y, -y, +z, -z) of voxel (x, y, z)."""
+    if j == 0:
+        x += 1
+    elif j == 1:
+        x -= 1
+    elif j == 2:
+        y += 1
+    elif j == 3:
+        y -= 1
+    elif j == 4:
+        z += 1
+    else:
+        z -= 1
+    return x, y, z
+
+
 @njit(cache=True)
 def grid_insert(lins, kmin, kmax, bidx, lab, bcount, fstack, meta):
     """Mark the voxels ``lins`` (linear keys, not yet in the grid) frontier voxels with label -1.
@@ -254,21 +272,7 @@ def frontier_delta(changed, first, kmin, kmax, nb, tkeys, tvals, blocks, bidx, l
                 rlab[nr] = cur
                 nr += 1
         for j in range(6):
-            x = rx
-            y = ry
-            z = rz
-            if j == 0:
-                x += 1
-            elif j == 1:
-                x -= 1
-            elif j == 2:
-                y += 1
-            elif j == 3:
-                y -= 1
-            elif j == 4:
-                z += 1
-            else:
-                z -= 1
+            x, y, z = _face_step(rx, ry, rz, j)
             if x < 0 or x > K0 - k0 or y < 0 or y > K1 - k1 or z < 0 or z > K2 - k2:
                 continue
             if _glab(x, y, z, nbx, nby, bidx, lab) != NONE:
@@ -416,21 +420,7 @@ def unknown_neighbours(keys, kmin, kmax, nb, tkeys, tvals, blocks):
     cache = np.array([-2, -1], np.int64)
     for i in range(keys.shape[0]):
         for j in range(6):
-            x = keys[i, 0]
-            y = keys[i, 1]
-            z = keys[i, 2]
-            if j == 0:
-                x += 1
-            elif j == 1:
-                x -= 1
-            elif j == 2:
-                y += 1
-            elif j == 3:
-                y -= 1
-            elif j == 4:
-                z += 1
-            else:
-                z -= 1
+            x, y, z = _face_step(keys[i, 0], keys[i, 1], keys[i, 2], j)
             if x < kmin[0] or x > kmax[0] or y < kmin[1] or y > kmax[1] or z < kmin[2] or z > kmax[2]:
                 continue
             if _value(x, y, z, kmin, kmax, nb, tkeys, tvals, blocks, cache) == UNKNOWN:
@@ -482,21 +472,7 @@ def cluster_targets(keys, offsets, max_targets, kmin, kmax, nb, tkeys, tvals, bl
                 own = table_lookup(tkeys, tvals, ((x0 - kmin[0]) >> 3)
                                    + nb[0] * (((y0 - kmin[1]) >> 3) + nb[1] * ((z0 - kmin[2]) >> 3)))
             for j in range(6):
-                x = x0
-                y = y0
-                z = z0
-                if j == 0:
-                    x += 1
-                elif j == 1:
-                    x -= 1
-                elif j == 2:
-                    y += 1
-                elif j == 3:
-                    y -= 1
-                elif j == 4:
-                    z += 1
-                else:
-                    z -= 1
+                x, y, z = _face_step(x0, y0, z0, j)
                 if x < kmin[0] or x > kmax[0] or y < kmin[1] or y > kmax[1] or z < kmin[2] or z > kmax[2]:
                     continue
                 rx = x - kmin[0]
@@ -782,21 +758,7 @@ def unknown_face_neighbours(keys, lo, hi, res, kmin, kmax, nb, tkeys, tvals, blo
     blk = np.int64(-1)
     for i in range(n):
         for d in range(6):
-            x = keys[i, 0]
-            y = keys[i, 1]
-            z = keys[i, 2]
-            if d == 0:
-                x += 1
-            elif d == 1:
-                x -= 1
-            elif d == 2:
-                y += 1
-            elif d == 3:
-                y -= 1
-            elif d == 4:
-                z += 1
-            else:
-                z -= 1
+            x, y, z = _face_step(keys[i, 0], keys[i, 1], keys[i, 2], d)
             px = (np.float64(x) + 0.5) * res
             py = (np.float64(y) + 0.5) * res
             pz = (np.float64(z) + 0.5) * res

@@ -18,6 +18,7 @@ log-odds allocated on demand), not with Ω.
 """
 
 import logging
+from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -36,6 +37,7 @@ CLAMP_MAX = 0.971
 FREE = 0
 OCCUPIED = 1
 UNKNOWN_STATE = -1
+OCCUPANCY_LOG_SCANS = 128  # scans whose occupied-status changes the map keeps (see occupancy_changes)
 
 
 def _logit(p: float) -> float:
@@ -165,6 +167,35 @@ class _MapView:
     @property
     def params(self) -> OccupancyParams:
         return self._params
+
+    def occupancy_changes(self, since_scan: int):
+        """The voxels whose occupied status changed in the scans after ``since_scan`` (up to this view's).
+
+        Parameters
+        ----------
+        since_scan : int
+            A scan count this map had in the same :attr:`epoch`.
+
+        Returns
+        -------
+        (keys (k, 3) int64, occupied (k,) bool) or None
+            Each scan's changes in scan order (a key may repeat: its last row is its
+            status now); ``occupied`` is the status after that scan. None when the log
+            (the last ``OCCUPANCY_LOG_SCANS`` scans of this epoch) does not reach back
+            to ``since_scan``, or ``since_scan`` is ahead of this view.
+        """
+        since = int(since_scan)
+        if since > self._scan_index:
+            return None
+        if since == self._scan_index:
+            return np.zeros((0, 3), np.int64), np.zeros(0, bool)
+        log_ = self._occ_log
+        if not log_ or log_[0][0] > since + 1:
+            return None
+        parts = [e for e in log_ if e[0] > since]
+        if len(parts) != self._scan_index - since:
+            return None  # a gap (cannot happen while the log is appended to per scan)
+        return np.concatenate([e[1] for e in parts]), np.concatenate([e[2] for e in parts])
 
     def count_occupied(self) -> int:
         """Number of occupied finest-resolution voxels."""
@@ -311,9 +342,8 @@ class _MapView:
         shape = tuple(int(v) for v in khi - klo + 1)
         if int(np.prod(shape)) > 200_000_000:
             raise MappingError(f"dense_window of {shape} voxels is too large")
-        g = [np.arange(klo[a], khi[a] + 1) for a in range(3)]
-        K = np.stack(np.meshgrid(*g, indexing="ij"), axis=-1).reshape(-1, 3)
-        return klo, self.state_at_keys(K).reshape(shape)
+        return klo, rc.dense_states(klo, np.array(shape, np.int64), self._kmin, self._kmax, self._nb, self._tkeys,
+                                    self._tvals, self._blocks)
 
     def distance_grid(self, lo, hi, unknown_is_obstacle: bool = False) -> tuple[np.ndarray, np.ndarray]:
         """Euclidean distance transform (metres, between voxel centres) over the window [lo, hi].
@@ -393,6 +423,7 @@ class MapSnapshot(_MapView):
         self._scan_index = m._scan_index
         self._epoch = m._epoch
         self._last = m._last
+        self._occ_log = tuple(m._occ_log)  # entries are immutable; the tuple fixes their number
         self._dist_offsets = m._dist_offsets  # immutable cached tables, safe to share
 
     def snapshot(self) -> "MapSnapshot":
@@ -462,6 +493,10 @@ class OccupancyMap(_MapView):
         self._shared = False
         self._dist_offsets = {}
         self._last: ScanResult = _empty_result(0, 0, 0)
+        # (scan index, keys (k, 3), occupied after (k,)) of the voxels whose occupied status each scan changed,
+        # for the last OCCUPANCY_LOG_SCANS scans of this epoch: lets a collision checker that last read the map
+        # several scans ago apply only what changed (a few hundred voxels a scan) instead of re-reading the map
+        self._occ_log: deque = deque(maxlen=OCCUPANCY_LOG_SCANS)
 
     # ---------------------------------------------------------------- state
     def snapshot(self) -> MapSnapshot:
@@ -539,6 +574,7 @@ class OccupancyMap(_MapView):
         self._scan_index += 1
         if P.shape[0] == 0:
             self._last = _empty_result(n_points, n_nan, self._scan_index)
+            self._log_occupancy(self._last)
             return self._last
         # OctoMap converts to float32 point3d; doing the same keeps keys identical on boundaries
         P = P.astype(np.float32).astype(np.float64)
@@ -584,7 +620,13 @@ class OccupancyMap(_MapView):
             n_beyond_range=int(np.count_nonzero(beyond)), n_occupied_hits=int(np.count_nonzero(end_occ)),
             n_updated=self._n_upd, changed_keys=_readonly(keys), old_states=_readonly(old),
             new_states=_readonly(new), scan_index=self._scan_index)
+        self._log_occupancy(self._last)
         return self._last
+
+    def _log_occupancy(self, r: ScanResult) -> None:
+        occ = (r.old_states == OCCUPIED) != (r.new_states == OCCUPIED)
+        self._occ_log.append((r.scan_index, _readonly(np.ascontiguousarray(r.changed_keys[occ])),
+                              _readonly(np.ascontiguousarray(r.new_states[occ] == OCCUPIED))))
 
     def _clip_starts(self, o: np.ndarray, ends: np.ndarray):
         """Ray starts: the origin, or (origin outside the domain) the entry point into it."""
@@ -671,3 +713,4 @@ class OccupancyMap(_MapView):
         self._n_free = 0
         self._epoch += 1
         self._last = _empty_result(0, 0, self._scan_index)
+        self._occ_log = deque(maxlen=OCCUPANCY_LOG_SCANS)

@@ -367,6 +367,48 @@ def values_at_keys(keys, kmin, kmax, nb, tkeys, tvals, blocks):
 
 
 @njit(cache=True)
+def dense_states(klo, shape, kmin, kmax, nb, tkeys, tvals, blocks):
+    """(nx, ny, nz) int8 states of the box of voxels ``klo .. klo + shape - 1`` (global keys).
+
+    -1 unknown (also outside the domain), 0 free, 1 occupied: ``state_at_keys`` of
+    every key of the box, without materialising the keys (one block lookup per run
+    of voxels that share a block).
+    """
+    out = np.empty((shape[0], shape[1], shape[2]), np.int8)
+    nbx = nb[0]
+    nby = nb[1]
+    cached_key = np.int64(-2)
+    blk = np.int64(-1)
+    for i in range(shape[0]):
+        x = klo[0] + i
+        for j in range(shape[1]):
+            y = klo[1] + j
+            for k in range(shape[2]):
+                z = klo[2] + k
+                if x < kmin[0] or x > kmax[0] or y < kmin[1] or y > kmax[1] or z < kmin[2] or z > kmax[2]:
+                    out[i, j, k] = -1
+                    continue
+                rx = x - kmin[0]
+                ry = y - kmin[1]
+                rz = z - kmin[2]
+                bkey = (rx >> 3) + nbx * ((ry >> 3) + nby * (rz >> 3))
+                if bkey != cached_key:
+                    cached_key = bkey
+                    blk = table_lookup(tkeys, tvals, bkey)
+                if blk < 0:
+                    out[i, j, k] = -1
+                else:
+                    v = blocks[blk, (rx & 7) + 8 * (ry & 7) + 64 * (rz & 7)]
+                    if v == UNKNOWN:
+                        out[i, j, k] = -1
+                    elif v > 0:
+                        out[i, j, k] = 1
+                    else:
+                        out[i, j, k] = 0
+    return out
+
+
+@njit(cache=True)
 def keys_of_points(points, inv_res):
     """Global voxel keys floor(x / res), (n, 3) int64.
 

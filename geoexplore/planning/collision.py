@@ -5,8 +5,9 @@ built from OctoMap's binary node stream (:func:`geoexplore.mapping.octomap_bt.en
 pruned, so a wall is a few large nodes). Testing the body sphere of radius r against the
 occupied nodes is the same test as the centre point against the voxels inflated by r (their
 Minkowski sum), so no inflated geometry is stored. The trees are kept between replans and
-updated incrementally: :meth:`CollisionChecker.update` diffs the map's occupied set against
-the cached one and rebuilds only the chunks whose voxels changed, lazily, when a query first
+updated incrementally: :meth:`CollisionChecker.update` applies the occupancy changes the map
+logged since the last update (or, without a log, diffs the map's occupied set against the
+cached one) and rebuilds only the chunks whose voxels changed, lazily, when a query first
 reaches them (a scan touches many chunks; a replan queries few). (One fcl box per voxel in a
 broadphase manager was tried first: near walls the body's AABB overlaps dozens of boxes and
 each pair costs a Python callback, about 75 µs per query against about 10 µs for an OcTree.)
@@ -46,7 +47,6 @@ _CHUNK_BITS = 5  # chunks of 2^5 = 32 voxels per axis
 _OCTO_OFFSET = 1 << 15  # OctoMap keys are voxel indices + 2^15 (16-bit)
 _MAX_WINDOW = 8_000_000  # voxels in the dense unknown-space window (8 MB of bools)
 _MAX_NEAR_CELLS = 16_000_000  # beyond this the near-obstacle grid uses cells of 2³ voxels
-_KEY_OFFSET = 1 << 20  # voxel indices in [-2^20, 2^20) are packed into one int64 key, 21 bits per axis
 
 
 @dataclass(frozen=True)
@@ -88,10 +88,38 @@ class CollisionConfig:
             raise PlanningError(f"unknown_horizon must be >= 0 or None, got {self.unknown_horizon}")
 
 
-def _pack_keys(idx: np.ndarray) -> np.ndarray:
-    """(k, 3) int voxel indices -> (k,) int64 keys (sortable, unique per voxel)."""
-    u = idx.astype(np.int64) + _KEY_OFFSET
-    return (u[:, 0] << 42) | (u[:, 1] << 21) | u[:, 2]
+def _pack_chunked(idx: np.ndarray) -> np.ndarray:
+    """(k, 3) voxel indices in [-2^15, 2^15) -> (k,) int64 keys ordered by chunk, then by (x, y, z) in the chunk.
+
+    Bits: chunk x, y, z (11 each), then the index inside the chunk x, y, z (5 each). The sorted keys of
+    the occupied voxels are so grouped by chunk: a chunk's voxels are one ``searchsorted`` range.
+    """
+    u = idx.astype(np.int64) + _OCTO_OFFSET
+    c = u >> _CHUNK_BITS
+    w = u & ((1 << _CHUNK_BITS) - 1)
+    return ((c[:, 0] << 38) | (c[:, 1] << 27) | (c[:, 2] << 16)
+            | (w[:, 0] << 10) | (w[:, 1] << 5) | w[:, 2])
+
+
+def _unpack_chunked(keys: np.ndarray) -> np.ndarray:
+    """Inverse of :func:`_pack_chunked`: (k,) int64 -> (k, 3) int64 voxel indices."""
+    c11, w5 = (1 << 11) - 1, (1 << _CHUNK_BITS) - 1
+    c = np.stack([(keys >> 38) & c11, (keys >> 27) & c11, (keys >> 16) & c11], axis=1)
+    w = np.stack([(keys >> 10) & w5, (keys >> 5) & w5, keys & w5], axis=1)
+    return (c << _CHUNK_BITS) + w - _OCTO_OFFSET
+
+
+def _chunk_of(keys: np.ndarray) -> np.ndarray:
+    """Chunk part of :func:`_pack_chunked` keys (a key's chunk is ``(key >> 15) << 15``)."""
+    return keys >> 15
+
+
+def _in_sorted(sorted_keys: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """(m,) bool: each of ``q`` is in the sorted array ``sorted_keys``."""
+    if sorted_keys.size == 0 or q.size == 0:
+        return np.zeros(q.shape, bool)
+    pos = np.minimum(np.searchsorted(sorted_keys, q), sorted_keys.size - 1)
+    return sorted_keys[pos] == q
 
 
 class CollisionChecker:
@@ -117,14 +145,15 @@ class CollisionChecker:
         self._lo_t, self._hi_t = self.inner.lo, self.inner.hi
         self._body = self._fcl.CollisionObject(self._fcl.Sphere(self.config.radius), self._fcl.Transform())
         self._request = self._fcl.CollisionRequest()
-        self._keys = np.zeros(0, dtype=np.int64)  # sorted packed keys of the occupied voxels in the trees
+        # sorted _pack_chunked keys of the occupied voxels in the trees (grouped by chunk)
+        self._keys = np.zeros(0, dtype=np.int64)
         self._chunks: dict[tuple, object] = {}  # chunk index -> fcl CollisionObject(OcTree)
         self._dirty: set = set()  # chunks whose voxels changed since their tree was built
-        self._by_chunk = (np.zeros(0, dtype=np.int64), np.zeros((0, 3), dtype=np.int64))
         self._chunk_m = None  # chunk edge, metres
         self._resolution = None
         self._map = None
         self._map_version = None
+        self._map_epoch = None
         self._drone = np.full(3, np.nan)
         self._near = None  # (nx, ny, nz) bool: cell may be within the radius of an occupied voxel
         self._stale = 0  # voxels freed since the grid was last rebuilt
@@ -150,16 +179,21 @@ class CollisionChecker:
             Where the drone is now (centre of the unknown horizon), metres.
         map_version : int, optional
             A number that changes whenever the map changes (its scan count); when given and equal
-            to the last one, nothing is re-read; when it is the next one and the map exposes
-            ``last_scan`` (an ``OccupancyMap``), only that scan's changed voxels are applied.
+            to the last one, nothing is re-read; when it is the map's scan count and the map logs its
+            occupancy changes (``occupancy_changes``, an ``OccupancyMap`` or its snapshot) back to
+            the last version, only those voxels are applied (else, for the next version, the
+            ``last_scan`` change record; else the whole occupied set is diffed).
         """
         p = np.asarray(drone_position, dtype=np.float64).reshape(3)
         if not np.isfinite(p).all():
             raise PlanningError(f"drone_position must be finite, got {p}")
         self._drone = p
         prev = self._map_version
+        epoch = getattr(map_view, "epoch", None)
+        if epoch != self._map_epoch:
+            prev = None  # the map was cleared: its change records do not lead from the cached set
         same = map_version is not None and map_version == prev
-        self._map, self._map_version = map_view, map_version
+        self._map, self._map_version, self._map_epoch = map_view, map_version, epoch
         if same:
             self._bind_unknown()
             return self
@@ -176,12 +210,21 @@ class CollisionChecker:
         elif abs(res - self._resolution) > 1e-12:
             raise PlanningError(f"map resolution changed from {self._resolution} to {res}")
         last = getattr(map_view, "last_scan", None)
-        if (prev is not None and map_version == prev + 1 and last is not None
+        log_ = None
+        if (prev is not None and map_version is not None and hasattr(map_view, "occupancy_changes")
+                and getattr(map_view, "scan_count", None) == map_version):
+            log_ = map_view.occupancy_changes(prev)
+        if log_ is not None:
+            # the scans since the last update, from the map's log: apply their changes, do not re-read the map
+            ck, occ = log_
+            self._apply_changes(np.asarray(ck, dtype=np.int64).reshape(-1, 3), np.asarray(occ, dtype=bool))
+        elif (prev is not None and map_version == prev + 1 and last is not None
                 and getattr(last, "scan_index", None) == map_version):
             # exactly one scan since the last update: apply its changes instead of re-reading the map
             ck = np.asarray(last.changed_keys, dtype=np.int64).reshape(-1, 3)
             old, now = np.asarray(last.old_states), np.asarray(last.new_states)
-            self._sync_occupied(added=ck[now == 1], removed=ck[(old == 1) & (now != 1)])
+            sel = (now == 1) | ((old == 1) & (now != 1))
+            self._apply_changes(ck[sel], now[sel] == 1)
         elif hasattr(map_view, "occupied_keys"):  # integer keys: no rounding of centres
             self._sync_occupied(np.asarray(map_view.occupied_keys(), dtype=np.int64).reshape(-1, 3))
         else:
@@ -190,40 +233,56 @@ class CollisionChecker:
         self._bind_unknown()
         return self
 
-    def _sync_occupied(self, idx: np.ndarray | None = None, added=None, removed=None) -> None:
+    def _apply_changes(self, keys: np.ndarray, occupied: np.ndarray) -> None:
+        """Apply occupancy changes in order: voxel ``keys[i]`` (k, 3) became occupied (``occupied[i]``) or not.
+
+        A voxel listed more than once ends with its last row's status.
+        """
+        if len(keys) and (keys.min() < -_OCTO_OFFSET or keys.max() >= _OCTO_OFFSET):
+            raise PlanningError("occupied voxel index out of OctoMap's 16-bit key range")
+        ck = _pack_chunked(keys)
+        # the last row of each key: a stable sort keeps the scan order among equal keys
+        order = np.argsort(ck, kind="stable")
+        ck, occ = ck[order], occupied[order]
+        last = np.ones(ck.size, bool)
+        last[:-1] = ck[1:] != ck[:-1]
+        ck, occ = ck[last], occ[last]
+        have = _in_sorted(self._keys, ck)
+        self._sync_occupied(gone=ck[~occ & have], new=ck[occ & ~have])
+
+    def _sync_occupied(self, idx: np.ndarray | None = None, gone=None, new=None) -> None:
         """Make the chunk trees match the occupied voxel indices ``idx`` (k, 3) int64 (k = floor(x / res)),
-        or apply the voxels ``added`` and ``removed`` (a, 3), (r, 3) to the cached set."""
+        or remove the sorted keys ``gone`` from the cached set and add the sorted keys ``new``
+        (:func:`_pack_chunked`; ``gone`` all cached, ``new`` none)."""
         if idx is not None:
             if len(idx) and (idx.min() < -_OCTO_OFFSET or idx.max() >= _OCTO_OFFSET):
                 raise PlanningError(f"occupied voxel index out of OctoMap's 16-bit key range: "
                                     f"{idx.min()}..{idx.max()}")
-            keys = np.sort(_pack_keys(idx)) if len(idx) else np.zeros(0, dtype=np.int64)  # map keys are unique
-            gone = np.setdiff1d(self._keys, keys, assume_unique=True)
-            new = np.setdiff1d(keys, self._keys, assume_unique=True)
+            keys = np.sort(_pack_chunked(idx)) if len(idx) else np.zeros(0, dtype=np.int64)  # map keys are unique
+            gone = self._keys[~_in_sorted(keys, self._keys)]
+            new = keys[~_in_sorted(self._keys, keys)]
         else:
-            if len(added) and (added.min() < -_OCTO_OFFSET or added.max() >= _OCTO_OFFSET):
-                raise PlanningError("occupied voxel index out of OctoMap's 16-bit key range")
-            gone = np.intersect1d(self._keys, _pack_keys(removed)) if len(removed) else np.zeros(0, np.int64)
-            new = np.setdiff1d(np.unique(_pack_keys(added)), self._keys) if len(added) else np.zeros(0, np.int64)
-            keys = np.union1d(np.setdiff1d(self._keys, gone, assume_unique=True), new)
+            keys = self._keys
+            if len(gone):
+                keep = np.ones(keys.size, bool)
+                keep[np.searchsorted(keys, gone)] = False
+                keys = keys[keep]
+            if len(new):
+                keys = np.insert(keys, np.searchsorted(keys, new), new)  # stays sorted: new is sorted
         changed = np.concatenate([gone, new])
         if len(changed):
-            all_idx = _unpack(keys)
-            all_chunk = _pack_keys(all_idx >> _CHUNK_BITS)
-            order = np.argsort(all_chunk, kind="stable")
-            self._by_chunk = (all_chunk[order], all_idx[order])
-            for ck in np.unique(_pack_keys(_unpack(changed) >> _CHUNK_BITS)).tolist():
-                cidx = tuple(int(v) for v in _unpack(np.array([ck]))[0])
+            for ck in np.unique(_chunk_of(changed)).tolist():
+                cidx = tuple(int(v) for v in (_unpack_chunked(np.array([ck << 15]))[0] >> _CHUNK_BITS))
                 self._chunks.pop(cidx, None)
                 self._dirty.add(cidx)  # rebuilt when a query first reaches it
         self._keys = keys
         self._stale += len(gone)
         if self._stale > max(1000, len(keys) // 4):
             self._near[...] = False
-            self._mark(_unpack(keys))
+            self._mark(_unpack_chunked(keys))
             self._stale = 0
         elif len(new):
-            self._mark(_unpack(new))
+            self._mark(_unpack_chunked(new))
         self.stats = {"added": int(len(new)), "removed": int(len(gone)), "occupied": int(len(keys)),
                       "chunks_built": len(self._chunks), "chunks_dirty": len(self._dirty)}
 
@@ -272,14 +331,13 @@ class CollisionChecker:
     def _build_chunk(self, cidx: tuple):
         """The fcl OcTree of chunk ``cidx`` from the cached occupied keys (None when it has none)."""
         self._dirty.discard(cidx)
-        sorted_chunk, sorted_idx = self._by_chunk
-        ck = int(_pack_keys(np.array([cidx], dtype=np.int64))[0])
-        lo, hi = np.searchsorted(sorted_chunk, ck), np.searchsorted(sorted_chunk, ck, side="right")
+        first = int(_pack_chunked(np.array([cidx], dtype=np.int64) << _CHUNK_BITS)[0])  # its voxel (0, 0, 0)
+        lo, hi = np.searchsorted(self._keys, first), np.searchsorted(self._keys, first + (1 << 15))
         if hi == lo:
             return None
         from geoexplore.mapping.octomap_bt import encode_tree
 
-        members = sorted_idx[lo:hi]
+        members = _unpack_chunked(self._keys[lo:hi])
         _, data = encode_tree(members + _OCTO_OFFSET, np.ones(len(members), dtype=bool))
         # python-fcl converts the stream through vector<char>: it needs signed byte values
         tree = self._fcl.OcTree(self._resolution, np.frombuffer(data, dtype=np.int8).tolist())
@@ -398,12 +456,6 @@ class CollisionChecker:
             if ok.any():
                 return cand[int(np.flatnonzero(ok)[0])]
         return None
-
-
-def _unpack(keys: np.ndarray) -> np.ndarray:
-    """Inverse of :func:`_pack_keys`: (k,) int64 -> (k, 3) int64 voxel indices."""
-    mask = (1 << 21) - 1
-    return np.stack([(keys >> 42) & mask, (keys >> 21) & mask, keys & mask], axis=1) - _KEY_OFFSET
 
 
 def _shrunk_or_fail(omega: Cuboid, radius: float) -> Cuboid:

@@ -242,6 +242,20 @@ class Candidate:
     key: float  # ranking key, larger is better
 
 
+def _frontier_rows(f, k: int) -> tuple:
+    """Candidate rows of frontier ``f``: its best ``k`` viewpoints by gain (stable), as the
+    :class:`CandidateSet` arrays (frontier id, centroid, position, yaw, gain)."""
+    vps = f.viewpoints
+    if len(vps) > k:
+        vps = sorted(vps, key=lambda v: -float(v.gain))[:k]
+    n = len(vps)
+    return (np.full(n, int(f.id), dtype=np.int64),
+            np.repeat(np.asarray(f.centroid, dtype=np.float64).reshape(1, 3), n, axis=0),
+            np.array([v.position for v in vps], dtype=np.float64).reshape(-1, 3),
+            np.array([float(v.yaw) for v in vps], dtype=np.float64),
+            np.array([float(v.gain) for v in vps], dtype=np.float64))
+
+
 class FrontierPlanner:
     """Shared machinery of the frontier policies: checker cache, replanning rule, RRT* fallback.
 
@@ -259,6 +273,9 @@ class FrontierPlanner:
         self._runs = 0
         self._visits: list[list] = []  # [position, count] of reached goals
         self._invalidated = False
+        # frontier id -> (the Frontier, k, its candidate rows) of the last candidates() call: a frontier object
+        # that is unchanged since (the tracker keeps it until the cluster changes) reuses its rows
+        self._rows_cache: dict[int, tuple] = {}
 
     def invalidate(self) -> None:
         """Drop the current path: the next :meth:`plan` chooses a new goal (e.g. after a back-off).
@@ -355,19 +372,21 @@ class FrontierPlanner:
     def candidates(self, snapshot: PlannerSnapshot) -> CandidateSet:
         """Viewpoints of all frontiers (the best ``viewpoints_per_frontier`` of each), as arrays."""
         k = self.config.viewpoints_per_frontier
-        fid, cen, pos, yaw, gain = [], [], [], [], []
+        cache, new_cache, parts = self._rows_cache, {}, []
         for f in snapshot.frontiers:
-            vps = f.viewpoints
-            if len(vps) > k:
-                vps = sorted(vps, key=lambda v: -float(v.gain))[:k]
-            for v in vps:
-                fid.append(int(f.id))
-                cen.append(f.centroid)
-                pos.append(v.position)
-                yaw.append(float(v.yaw))
-                gain.append(float(v.gain))
-        cs = CandidateSet(np.array(fid, dtype=np.int64), np.array(cen, dtype=np.float64).reshape(-1, 3),
-                          np.array(pos, dtype=np.float64).reshape(-1, 3), np.array(yaw), np.array(gain))
+            hit = cache.get(int(f.id))
+            if hit is not None and hit[0] is f and hit[1] == k:
+                rows = hit[2]
+            else:
+                rows = _frontier_rows(f, k)
+            new_cache[int(f.id)] = (f, k, rows)
+            if len(rows[0]):
+                parts.append(rows)
+        self._rows_cache = new_cache
+        if parts:
+            cs = CandidateSet(*(np.concatenate([r[i] for r in parts]) for i in range(5)))
+        else:
+            cs = CandidateSet(np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0), np.zeros(0))
         if self._visits and len(cs):
             r = 3 * self.config.goal_reached
             keep = np.ones(len(cs), dtype=bool)

@@ -307,3 +307,59 @@ def test_dense_window_and_distance_grid():
     ref = np.linalg.norm(q[:, None, :] - c[None], axis=2).min(axis=1) * RES
     assert np.allclose(dist[tuple(q.T)], ref)
     assert np.all(dist[occ] == 0)
+
+
+def test_dense_window_beyond_the_domain_is_unknown():
+    poses, scans = _scene(8, n_poses=1, n_points=1500)
+    m = OccupancyMap(RES, ((-1, -1, -1), (7, 6, 4)))
+    m.insert_scan(scans[0], poses[0][:3, 3])
+    klo, st = m.dense_window((-1.55, -1.3, -1.23), (7.45, 6.7, 4.6))  # sticks out on every face
+    K = np.stack(np.meshgrid(*[np.arange(klo[a], klo[a] + st.shape[a]) for a in range(3)], indexing="ij"), -1)
+    assert st.dtype == np.int8
+    assert np.array_equal(st.ravel(), m.state_at_keys(K.reshape(-1, 3)))
+    assert (st == -1).any() and (st == 0).any() and (st == 1).any()
+
+
+def _occupied_set(view):
+    return {tuple(k) for k in view.occupied_keys().tolist()}
+
+
+@settings(max_examples=15, deadline=None)
+@given(seed=st.integers(0, 10_000), n_scans=st.integers(1, 8))
+def test_occupancy_changes_replay_to_the_occupied_set(seed, n_scans):
+    """Applying occupancy_changes(since) row by row to the occupied set at ``since`` gives the set now."""
+    poses, scans = _scene(seed, n_poses=n_scans, n_points=300)
+    m = OccupancyMap(RES, ((-1, -1, -1), (7, 6, 4)))
+    sets, snaps = [_occupied_set(m)], [m.snapshot()]
+    for T, P in zip(poses, scans):
+        m.insert_scan(P, T[:3, 3], max_range=4.0)
+        sets.append(_occupied_set(m))
+        snaps.append(m.snapshot())
+    for since in range(n_scans + 1):
+        keys, occ = m.occupancy_changes(since)
+        s = set(sets[since])
+        for k, o in zip(keys.tolist(), occ.tolist()):
+            (s.add if o else s.discard)(tuple(k))
+        assert s == sets[-1]
+        # a snapshot's log stops at its own scan
+        if since < n_scans:
+            keys, occ = snaps[since + 1].occupancy_changes(since)
+            s = set(sets[since])
+            for k, o in zip(keys.tolist(), occ.tolist()):
+                (s.add if o else s.discard)(tuple(k))
+            assert s == sets[since + 1]
+    assert snaps[0].occupancy_changes(n_scans) is None  # ahead of that view
+    m.clear()
+    assert m.occupancy_changes(0) is None  # the log does not cross a clear
+
+
+def test_occupancy_log_keeps_the_last_scans_only():
+    from geoexplore.mapping.occupancy import OCCUPANCY_LOG_SCANS
+
+    m = OccupancyMap(RES, ((-1, -1, -1), (1, 1, 1)))
+    m.insert_scan(np.array([[0.55, 0.05, 0.05]]), [0.05, 0.05, 0.05])
+    for _ in range(OCCUPANCY_LOG_SCANS):
+        m.insert_scan(np.zeros((0, 3)), [0.05, 0.05, 0.05])
+    assert m.occupancy_changes(0) is None  # the first scan fell out of the log
+    keys, occ = m.occupancy_changes(1)
+    assert keys.shape == (0, 3) and occ.shape == (0,)

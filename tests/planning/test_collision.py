@@ -192,3 +192,44 @@ def test_a_drone_can_leave_a_fresh_start_seen_by_one_forward_camera_scan():
     c = CollisionChecker(ROOM).update(m, T_wb[:3, 3])
     assert c.is_motion_valid(T_wb[:3, 3], (2.5, 4.0, 1.5))  # straight ahead, in view
     assert not c.is_motion_valid(T_wb[:3, 3], (1.0, 2.5, 1.5))  # sideways: never observed
+
+
+def test_log_updates_every_few_scans_match_a_full_read():
+    """Snapshots several scans apart (the exploration loop's case), and a map cleared in between."""
+    from geoexplore.planning.collision import _pack_chunked
+
+    boxes = room_boxes()
+    m = OccupancyMap(0.1, ROOM)
+    cfg = CollisionConfig(unknown_is_obstacle=False)
+    inc = CollisionChecker(ROOM, cfg)
+    rng = np.random.default_rng(3)
+    origins = [(1.5, 1.5, 1.0), (6.5, 1.5, 1.0), (2.0, 6.5, 2.0), (1.6, 1.5, 1.1), (6.0, 6.5, 1.0), (4.0, 4.0, 2.5),
+               (3.0, 2.0, 1.5), (5.5, 5.0, 2.0)]
+    P = rng.uniform((0.3, 0.3, 0.3), (7.7, 7.7, 3.7), (300, 3))
+    for step, o in enumerate(origins):
+        # noisy scans, so voxels also turn free again between the updates
+        pts = cast(o, fibonacci_dirs(1500), boxes) + rng.normal(0, 0.05, (1500, 3))
+        m.insert_scan(pts, np.array(o))
+        if step == 5:
+            m.clear()
+            m.insert_scan(pts, np.array(o))
+        if step % 3 == 2 or step == len(origins) - 1:
+            inc.update(m.snapshot(), o, map_version=m.scan_count)
+            fresh = CollisionChecker(ROOM, cfg).update(m.snapshot(), o)
+            np.testing.assert_array_equal(inc._keys, fresh._keys)
+            np.testing.assert_array_equal(inc._keys, np.sort(_pack_chunked(m.occupied_keys())))
+            np.testing.assert_array_equal(inc.are_states_valid(P), fresh.are_states_valid(P))
+
+
+@settings(max_examples=50, deadline=None)
+@given(st.lists(st.tuples(*[st.integers(-(1 << 15), (1 << 15) - 1)] * 3), min_size=1, max_size=40))
+def test_chunked_keys_round_trip_and_group_by_chunk(idx):
+    from geoexplore.planning.collision import _CHUNK_BITS, _chunk_of, _pack_chunked, _unpack_chunked
+
+    K = np.array(idx, dtype=np.int64)
+    keys = _pack_chunked(K)
+    np.testing.assert_array_equal(_unpack_chunked(keys), K)
+    # sorted keys: by chunk (x, y, z), then by voxel (x, y, z): the order of the tuples (chunk, voxel)
+    ref = sorted(range(len(K)), key=lambda i: (tuple(K[i] >> _CHUNK_BITS), tuple(K[i])))
+    assert np.array_equal(np.sort(keys), keys[ref])
+    assert len(np.unique(_chunk_of(keys))) == len({tuple(c) for c in (K >> _CHUNK_BITS).tolist()})

@@ -253,3 +253,31 @@ def test_open_tour_is_a_short_permutation():
         return np.linalg.norm(np.diff(np.vstack([np.zeros(3), P[o]]), axis=0), axis=1).sum()
 
     assert length(order) <= length(np.argsort(np.linalg.norm(P, axis=1)))
+
+
+def test_candidate_rows_reused_across_replans_equal_fresh_ones():
+    """The per-frontier row cache: unchanged Frontier objects reuse their rows, changed ones are rebuilt."""
+    from geoexplore.planning.scenes import cast, fibonacci_dirs
+
+    boxes = room_boxes()
+    m = scanned_map(boxes, [(1.5, 1.5, 1.0)], n_rays=3000)
+    ft = FrontierTracker()
+    ft.update(m)
+    cached = make_planner("nearest", CFG)
+    for o in [(2.0, 1.5, 1.0), (2.5, 2.0, 1.2), (2.5, 2.0, 1.2)]:
+        fs = ft.frontiers
+        a = cached.candidates(snap(m, frontiers=fs))
+        b = make_planner("nearest", CFG).candidates(snap(m, frontiers=fs))
+        assert len(a) > 0
+        for name in ("frontier_id", "centroid", "position", "yaw", "gain"):
+            x, y = getattr(a, name), getattr(b, name)
+            assert x.dtype == y.dtype and x.shape == y.shape
+            np.testing.assert_array_equal(x, y)
+        # the old per-viewpoint loop, as the reference
+        k = CFG.viewpoints_per_frontier
+        ref = [(f.id, v.position, v.yaw, v.gain) for f in fs for v in sorted(f.viewpoints, key=lambda v: -v.gain)[:k]]
+        assert [int(i) for i in a.frontier_id] == [r[0] for r in ref]
+        np.testing.assert_array_equal(a.position, np.array([r[1] for r in ref]).reshape(-1, 3))
+        m.insert_scan(cast(o, fibonacci_dirs(3000), boxes), np.array(o))
+        ft.update(m)
+    assert cached._rows_cache.keys() == {int(f.id) for f in fs}
