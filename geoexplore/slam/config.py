@@ -61,6 +61,10 @@ class InitConfig:
         no initialisation is tried.
     max_frames_apart : int
         Re-pick the initial frame after this many failed attempts.
+    min_map_points : int
+        The initial map must keep this many points after its bundle adjustment, else it is dropped and
+        initialisation starts again (ORB-SLAM2 asks 100 tracked points of the second keyframe, ORB-SLAM3 50).
+        50: with 100 testworld V1_01 drops its 94-point map at frame 224 and initialises only at frame 448.
     """
 
     ransac_iterations: int = 200
@@ -71,6 +75,7 @@ class InitConfig:
     min_matches: int = 100
     min_median_flow_px: float = 2.0
     max_frames_apart: int = 30
+    min_map_points: int = 50
 
 
 @dataclass(frozen=True)
@@ -106,6 +111,9 @@ class TrackingConfig:
     motion_pose_rounds : int
         Rounds for the pose optimisation after the motion-model search; the local-map optimisation
         that follows always runs ``pose_rounds``.
+    reset_max_keyframes : int
+        Tracking lost while the map has at most this many keyframes drops the map and initialises
+        again instead of relocalising (ORB-SLAM3: 10; 5 kept, the same runs on the study's sequences).
     """
 
     motion_search_radius: float = 15.0
@@ -120,6 +128,7 @@ class TrackingConfig:
     pose_rounds: int = 4
     chi2: float = 5.991
     motion_pose_rounds: int = 2
+    reset_max_keyframes: int = 5
 
 
 @dataclass(frozen=True)
@@ -143,8 +152,21 @@ class MappingConfig:
         40 -> 92 %, ATE 11.7 -> 4.0 % of the path; the room orbit never has such keyframes (identical run).
     sparse_baseline_depth_ratio, sparse_parallax_deg : float
         The relaxed baseline / depth and parallax of such a keyframe.
+    sparse_triangulation_neighbours : int
+        Covisible keyframes such a keyframe triangulates against (20, ORB-SLAM's monocular count): on
+        testworld V1_01 tracked after init 92 -> 100 %, ATE 4.0 -> 3.3 % of the path, cloud median
+        1.73 -> 1.31 m; room, maze and room-medium runs unchanged byte for byte.
     min_found_ratio : float
         Cull a recent point when found/visible < this (0.25).
+    min_point_parallax_deg : float
+        Cull a recent point when, two keyframes after its creation, the rays of its observers still
+        span less than this angle (degrees; 0 disables): its depth, and so the scale it passes on, is
+        barely constrained. 0 by measurement: 1 (0.25) degrees raised testworld's ATE from 3.3 to 14.8
+        (4.9) % of the path.
+    ba_min_parallax_deg : float
+        Local BA leaves out points whose observers' rays span less than this (degrees; 0 keeps all):
+        far points fix rotation but hardly the scale, and their poorly known depths can pull it. 0 by
+        measurement: 1 (0.25) degrees gave testworld 14.2 (5.5) % of the path instead of 3.3 %.
     ba_window : int
         Keyframes optimised in local BA (the current one and its best covisible ones).
     ba_fixed : int
@@ -165,7 +187,10 @@ class MappingConfig:
     sparse_keyframe_points: int = 100
     sparse_baseline_depth_ratio: float = 0.003
     sparse_parallax_deg: float = 0.5
+    sparse_triangulation_neighbours: int = 20
     min_found_ratio: float = 0.25
+    min_point_parallax_deg: float = 0.0
+    ba_min_parallax_deg: float = 0.0
     ba_window: int = 5
     ba_fixed: int = 2
     ba_iterations: int = 5

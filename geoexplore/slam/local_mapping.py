@@ -71,17 +71,48 @@ class LocalMapper:
                 self.touched.add(mp.id)
         m.update_connections(kf)
 
+    def parallax_deg(self, pids: list) -> np.ndarray:
+        """(n,) float64 degrees: the widest angle between a point's first observer's ray and the others'."""
+        m = self.map
+        out = np.zeros(len(pids))
+        if not pids:
+            return out
+        pts = [m.points[p] for p in pids]
+        owner, kid, _ = m._observation_arrays(pts)
+        if len(owner) == 0:
+            return out
+        (xyz,) = m.gather(np.asarray(pids, np.int64), "xyz")
+        C = np.array([m.keyframes[k].center for k in kid.tolist()]).reshape(-1, 3)
+        rays = xyz[owner] - C
+        rays /= np.maximum(np.linalg.norm(rays, axis=1, keepdims=True), 1e-12)
+        # owner is sorted (point by point): the first ray of each point starts its run
+        starts = np.flatnonzero(np.r_[True, owner[1:] != owner[:-1]])
+        first = np.repeat(starts, np.diff(np.r_[starts, len(owner)]))
+        cos = np.clip((rays * rays[first]).sum(1), -1.0, 1.0)
+        out[owner[starts]] = np.degrees(np.arccos(np.minimum.reduceat(cos, starts)))
+        return out
+
     # --- 2. cull recent points ---------------------------------------------------------------
     def cull_points(self, kf: Keyframe) -> int:
-        """ORB-SLAM ``MapPointCulling``: found/visible < 0.25, or <= 2 observers two keyframes later."""
+        """ORB-SLAM ``MapPointCulling``: found/visible < 0.25, or <= 2 observers two keyframes later.
+
+        With ``min_point_parallax_deg`` also points whose observers' rays still meet at a smaller angle
+        two keyframes later.
+        """
         m = self.map
         keep, culled = [], 0
+        low_parallax: set[int] = set()
+        if self.cfg.min_point_parallax_deg > 0:
+            aged = [p for p in self.recent if p in m.points and kf.id - m.points[p].first_kf >= 2]
+            par = self.parallax_deg(aged)
+            low_parallax = {p for p, a in zip(aged, par.tolist()) if a < self.cfg.min_point_parallax_deg}
         for pid in self.recent:
             mp = m.points.get(pid)
             if mp is None:
                 continue
             age = kf.id - mp.first_kf
-            if mp.found_ratio < self.cfg.min_found_ratio or (age >= 2 and len(mp.observations) <= 2):
+            if (mp.found_ratio < self.cfg.min_found_ratio or (age >= 2 and len(mp.observations) <= 2)
+                    or pid in low_parallax):
                 m.erase_point(mp)
                 culled += 1
             elif age < 3:
@@ -96,12 +127,12 @@ class LocalMapper:
         f1 = kf.features
         sf = f1.scale_factor
         ratio_factor = 1.5 * sf
-        neighbours = m.covisible(kf, self.cfg.triangulation_neighbours)
         P1 = K @ kf.T_cam_world[:3]
         O1 = kf.center
         # a keyframe that tracks few points (slow forward flight: little parallax anywhere) accepts
         # lower-parallax points rather than let the map starve; well-tracked keyframes keep ORB-SLAM's checks
-        sparse = int((kf.point_ids >= 0).sum()) < self.cfg.sparse_keyframe_points
+        sparse = self._is_sparse(kf)
+        neighbours = m.covisible(kf, self._n_neighbours(sparse))
         min_ratio = self.cfg.sparse_baseline_depth_ratio if sparse else self.cfg.min_baseline_depth_ratio
         max_cos = np.cos(np.radians(self.cfg.sparse_parallax_deg if sparse else self.cfg.min_parallax_deg))
         created = 0
@@ -153,6 +184,13 @@ class LocalMapper:
                 self.recent.append(mp.id)
                 created += 1
         return created
+
+    def _is_sparse(self, kf: Keyframe) -> bool:
+        """A keyframe tracking fewer than ``sparse_keyframe_points`` map points (relaxed triangulation)."""
+        return int((kf.point_ids >= 0).sum()) < self.cfg.sparse_keyframe_points
+
+    def _n_neighbours(self, sparse: bool) -> int:
+        return self.cfg.sparse_triangulation_neighbours if sparse else self.cfg.triangulation_neighbours
 
     def _median_depth(self, kf: Keyframe) -> float:
         ids = kf.point_ids[kf.point_ids >= 0]
@@ -234,6 +272,10 @@ class LocalMapper:
         point_ids = set()
         for k in local:
             point_ids.update(p for p in k.point_ids[k.point_ids >= 0].tolist() if p in m.points)
+        if self.cfg.ba_min_parallax_deg > 0 and point_ids:
+            cand = sorted(point_ids)
+            par = self.parallax_deg(cand)
+            point_ids = {p for p, a in zip(cand, par.tolist()) if a >= self.cfg.ba_min_parallax_deg}
         if not point_ids:
             return None
         # every observation of the local points as flat arrays, in the order of the point set

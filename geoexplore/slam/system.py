@@ -457,7 +457,7 @@ class Slam:
             self.state = "lost"
             self._records.append((timestamp, "lost", self.map_id, -1, None))
             return TrackResult("lost", None, 0, False, timestamp, self.map_id)
-        if n_kf <= 5 and self.state != "lost":
+        if n_kf <= self.config.tracking.reset_max_keyframes and self.state != "lost":
             # ORB-SLAM: lost right after initialisation -> the map is not worth keeping
             log.info("frame %d: tracking lost with %d keyframes; reinitialising", self._frame_index, n_kf)
             self._reset_map()
@@ -584,7 +584,7 @@ class Slam:
                     m.erase_point(m.points[p])
         for mp in list(m.points.values()):
             m.update_point(mp)
-        if len(m.points) < self.config.init.min_triangulated:
+        if len(m.points) < self.config.init.min_map_points:
             log.info("initial map has %d points after BA: reset", len(m.points))
             return False
         cur.T_cam_world = kf1.T_cam_world.copy()

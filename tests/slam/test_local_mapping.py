@@ -73,8 +73,9 @@ def test_sparse_keyframe_triangulates_at_lower_parallax(sparse_points, expect_po
     # 6 mm per keyframe, only the 3 newest neighbours: baseline/depth 0.004-0.005, parallax < 0.6 deg. The
     # strict checks create nothing; a keyframe counted as sparse (it tracks 100 < 1000 points) does.
     scene, m, kfs, obs = _slow_sideways_map(n_views=21, step=0.006)
-    cfg = MappingConfig(triangulation_neighbours=3, sparse_keyframe_points=sparse_points,
-                        sparse_baseline_depth_ratio=0.003, sparse_parallax_deg=0.3)
+    cfg = MappingConfig(triangulation_neighbours=3, sparse_triangulation_neighbours=3,
+                        sparse_keyframe_points=sparse_points, sparse_baseline_depth_ratio=0.003,
+                        sparse_parallax_deg=0.3)
     mapper = LocalMapper(m, scene.camera.K, cfg)
     new = kfs[-1]
     mapper.process_keyframe(new)
@@ -85,3 +86,57 @@ def test_sparse_keyframe_triangulates_at_lower_parallax(sparse_points, expect_po
         err = [np.linalg.norm(m.points[p].xyz - scene.points_world[idx_new[m.points[p].observations[new.id]]])
                / np.linalg.norm(m.points[p].xyz - new.center) for p in mapper.recent]
         assert np.median(err) < 0.3  # low parallax: tens of percent in depth, but not wrong matches
+
+
+@pytest.mark.parametrize("sparse_points, expect_points", [(0, False), (1000, True)])
+def test_sparse_keyframe_triangulates_against_more_neighbours(sparse_points, expect_points):
+    # ORB-SLAM's strict checks for every keyframe; only the neighbour count differs for a sparse one. The 5
+    # newest neighbours lack baseline (previous test), 20 reach back far enough.
+    scene, m, kfs, obs = _slow_sideways_map(n_views=21, step=0.006)
+    cfg = MappingConfig(triangulation_neighbours=5, sparse_triangulation_neighbours=20,
+                        sparse_keyframe_points=sparse_points, sparse_baseline_depth_ratio=0.01,
+                        sparse_parallax_deg=1.146)
+    mapper = LocalMapper(m, scene.camera.K, cfg)
+    new = kfs[-1]
+    mapper.process_keyframe(new)
+    created = mapper.create_points(new)
+    assert (created > 50) if expect_points else (created == 0)
+
+
+def test_parallax_is_the_widest_angle_from_the_first_observer():
+    scene, m, kfs, _ = _slow_sideways_map(n_views=21, step=0.006)
+    mapper = LocalMapper(m, scene.camera.K, MappingConfig())
+    pids = sorted(m.points)
+    got = mapper.parallax_deg(pids)
+    for p, a in zip(pids, got.tolist()):
+        mp = m.points[p]
+        rays = np.array([mp.xyz - m.keyframes[k].center for k in mp.observations])
+        rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+        assert a == pytest.approx(np.degrees(np.arccos(np.clip(rays[1:] @ rays[0], -1, 1))).max(), abs=1e-9)
+    # 12 cm of sideways baseline at 3-6 m depth: 1.1-2.3 degrees straight ahead, less off-axis
+    assert 0.5 < got.min() and got.max() < 2.5
+    assert mapper.parallax_deg([]).shape == (0,)
+
+
+@pytest.mark.parametrize("threshold", [0.0, 1.5])
+def test_recent_points_below_the_parallax_threshold_are_culled(threshold):
+    scene, m, kfs, _ = _slow_sideways_map(n_views=21, step=0.006)
+    mapper = LocalMapper(m, scene.camera.K, MappingConfig(min_point_parallax_deg=threshold))
+    pids = sorted(m.points)
+    par = mapper.parallax_deg(pids)
+    mapper.recent = list(pids)  # seen by 20 keyframes since keyframe 0: only the parallax can cull them
+    culled = mapper.cull_points(kfs[-1])
+    assert culled == int((par < threshold).sum())
+    assert set(m.points) == {p for p, a in zip(pids, par.tolist()) if a >= threshold}
+    if threshold:
+        assert 0 < culled < len(pids)
+
+
+def test_local_ba_leaves_out_low_parallax_points():
+    scene, m, kfs, _ = _slow_sideways_map(n_views=21, step=0.006)
+    before = {p: mp.xyz.copy() for p, mp in m.points.items()}
+    mapper = LocalMapper(m, scene.camera.K, MappingConfig(ba_min_parallax_deg=90.0))
+    assert mapper.bundle_adjust(kfs[-2]) is None  # no point spans 90 degrees: nothing to adjust
+    assert all(np.array_equal(m.points[p].xyz, X) for p, X in before.items())
+    mapper = LocalMapper(m, scene.camera.K, MappingConfig(ba_min_parallax_deg=0.0))
+    assert mapper.bundle_adjust(kfs[-2]).ok

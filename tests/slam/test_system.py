@@ -236,3 +236,29 @@ def test_load_map_errors(room60, tmp_path):
 
     with pytest.raises(SlamError, match="no keyframes"):
         Slam(ARDRONE_FRONT, map=Map())
+
+
+def test_loss_with_few_keyframes_resets_the_map(room60):
+    """With ``reset_max_keyframes`` above the map's keyframe count a loss drops the map (ORB-SLAM3's reset)."""
+    from dataclasses import replace
+
+    stamps, imgs, _ = room60
+    cfg = SlamConfig()
+    cfg = replace(cfg, tracking=replace(cfg.tracking, reset_max_keyframes=1000))
+    slam, results = run(imgs[:56], stamps[:56], cfg, hook=_blackout)
+    states = [r.state for r in results]
+    assert "ok" in states[:52]
+    assert states[52] == "not_initialized" and slam.state == "not_initialized"
+    assert slam.stats()["maps"] == 1 and not slam.map.keyframes
+    assert slam.stats()["tracked"] == 0  # the dropped map's frames count as lost
+
+
+def test_initial_map_below_min_map_points_is_dropped(room60):
+    from dataclasses import replace
+
+    stamps, imgs, _ = room60
+    cfg = SlamConfig()
+    cfg = replace(cfg, init=replace(cfg.init, min_map_points=10**6))
+    slam, results = run(imgs[:25], stamps[:25], cfg)
+    assert all(r.state == "not_initialized" for r in results)
+    assert not slam.map.keyframes

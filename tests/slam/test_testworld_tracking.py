@@ -28,8 +28,8 @@ def testworld_sequence(tmp_path_factory):
     return out
 
 
-REASON = ("testworld V1_01, velocity heading capped at 45 deg/s, slow forward flight (issue 4): 92 % tracked after "
-          "init, ATE 4.0 % of the path, cloud median 1.7 m (scale drift at low parallax)")
+REASON = ("testworld V1_01, velocity heading capped at 45 deg/s, slow forward flight (issue 4): 100 % tracked after "
+          "init (met), ATE 3.3 % of the path, cloud median 1.3 m (scale drift at low parallax; far points)")
 
 
 @pytest.mark.xfail(strict=True, raises=AssertionError, reason=REASON)
