@@ -2,6 +2,7 @@
 
 Run: python benchmarks/bench_explore.py [--worlds room testworld] [--seeds 0 1 2] [--max-time room=150 ...]
      [--policies gain nearest] [--jobs 2] [--json out.json]
+     [--oracle-follower drone|slam] [--follower-set cruise_speed=1.0 ...]
 
 Every (world, seed) runs with each policy on the same world and seed in oracle mode (the planner
 judged alone). Prints one Markdown table per world and a summary with the ratio
@@ -28,12 +29,17 @@ def machine() -> str:
     return machine_line()
 
 
-def run_one(world, policy, seed, max_time):
+def run_one(world, policy, seed, max_time, oracle_follower=None, follower_set=None):
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     from geoexplore.explore import ExploreConfig, run_exploration
+    from geoexplore.planning.follower import FollowerConfig
 
+    kw = {} if oracle_follower is None else {"oracle_follower": oracle_follower}
+    if follower_set:  # the drone-limit follower with some fields changed (both policies alike)
+        kw["follower"] = FollowerConfig.without_slam(**follower_set)
     t0 = time.perf_counter()
-    rep = run_exploration(ExploreConfig(world=world, mode="oracle", policy=policy, seed=seed, max_time_s=max_time))
+    rep = run_exploration(ExploreConfig(world=world, mode="oracle", policy=policy, seed=seed, max_time_s=max_time,
+                                        **kw))
     d = rep.data
     return {"world": world, "policy": policy, "seed": seed, "coverage": d["coverage"],
             "surface_coverage": d["surface_coverage"], "collisions": d["collisions"],
@@ -55,12 +61,22 @@ def main(argv=None) -> int:
     ap.add_argument("--max-time", nargs="*", default=[], help="WORLD=SECONDS overrides")
     ap.add_argument("--jobs", type=int, default=1, help="runs in parallel (processes); results do not change")
     ap.add_argument("--json", default=None, help="also write the rows as JSON")
+    ap.add_argument("--oracle-follower", choices=["drone", "slam"], default=None,
+                    help="ExploreConfig.oracle_follower (default: the config's)")
+    ap.add_argument("--follower-set", nargs="*", default=[],
+                    help="FIELD=VALUE overrides of FollowerConfig.without_slam() (implies the drone follower)")
     args = ap.parse_args(argv)
     limits = dict(DEFAULT_MAX_TIME)
     for kv in args.max_time:
         k, v = kv.split("=")
         limits[k] = float(v)
-    jobs = [(w, p, s, limits.get(w, 300.0)) for w in args.worlds for s in args.seeds for p in args.policies]
+    fset = {}
+    for kv in args.follower_set:
+        k, v = kv.split("=")
+        fset[k] = v.lower() == "true" if v.lower() in ("true", "false") else float(v)
+    of = "drone" if fset else args.oracle_follower
+    jobs = [(w, p, s, limits.get(w, 300.0), of, fset or None)
+            for w in args.worlds for s in args.seeds for p in args.policies]
 
     def note(r):
         print(f"# {r['world']} {r['policy']} seed {r['seed']}: coverage {r['coverage']:.3f}, t90 {fmt(r['t90'])} s, "
@@ -78,7 +94,8 @@ def main(argv=None) -> int:
         for j in jobs:
             rows.append(run_one(*j))
             note(rows[-1])
-    print(f"Machine: {machine()} (shared with other jobs while measuring: wall-clock figures are pessimistic)\n")
+    print(f"Machine: {machine()} (shared with other jobs while measuring: wall-clock figures are pessimistic)")
+    print(f"Oracle follower: {of or 'config default'}{(' with ' + ' '.join(args.follower_set)) if fset else ''}\n")
     for world in args.worlds:
         print(f"### {world} (oracle mode, max {limits.get(world, 300.0):g} sim s)\n")
         print("| policy | seed | coverage | surface | collisions | t90 [s] | t95 [s] | path [m] | realtime x | "

@@ -6,6 +6,7 @@ from dataclasses import dataclass, field
 from geoexplore.errors import ExploreError
 
 MODES = ("slam", "oracle")
+ORACLE_FOLLOWERS = ("drone", "slam")
 TERMINATIONS = ("complete", "timeout", "stuck", "no_init")
 
 
@@ -73,6 +74,15 @@ class ExploreConfig:
     look_around_rate : float
         Oracle mode: yaw rate while no plan exists (turning in place costs SLAM its track, so
         slam mode only drifts forward slowly instead), rad/s.
+    oracle_follower : {"drone", "slam"}
+        Oracle mode, when ``follower`` is None: ``drone`` flies by the drone's own limits
+        (:meth:`~geoexplore.planning.follower.FollowerConfig.without_slam`: full yaw rate at any
+        speed, full speed, turning to the goal's yaw in flight), and the policy's leg times use the
+        same limits; ``slam`` keeps the SLAM-safe follower of slam mode (1 m/s, yaw rate tied to
+        speed; 1.5 m/s in a large world), as before 2026-12-17. slam mode always uses the SLAM-safe one.
+    oracle_travel_heading : bool
+        ``oracle_follower="drone"``: the policy's ``travel_heading`` leg times (turn to the direction
+        of travel, then to the viewpoint's yaw) instead of FUEL's ``max(distance / v, |Δyaw| / w)``.
     keep_trajectory_every : int
         Keep every k-th step's poses in memory for the trajectory files (bounded memory).
     drone, follower, frontier, viewpoint, policy_config, slam, alignment : frozen configs
@@ -102,6 +112,8 @@ class ExploreConfig:
     init_speed: float = 0.3
     scale_flight_m: float = 1.2
     look_around_rate: float = 0.5
+    oracle_follower: str = "drone"
+    oracle_travel_heading: bool = False
     keep_trajectory_every: int = 1
     drone: object = None
     follower: object = None
@@ -137,6 +149,9 @@ class ExploreConfig:
             raise ExploreError(f"max_range must be a finite number > 0 or None, got {self.max_range!r}")
         if self.renderer not in ("auto", "gl", "ray"):
             raise ExploreError(f"renderer must be auto, gl or ray, got {self.renderer!r}")
+        if self.oracle_follower not in ORACLE_FOLLOWERS:
+            raise ExploreError(f"oracle_follower must be one of {', '.join(ORACLE_FOLLOWERS)}, "
+                               f"got {self.oracle_follower!r}")
         if not isinstance(self.policy, str) or not self.policy:
             raise ExploreError(f"policy must be a planner name, got {self.policy!r}")
 
@@ -171,5 +186,5 @@ class ExploreConfig:
         keys = ("world", "mode", "real_life", "policy", "seed", "max_time_s", "frame_rate_hz", "alignment_rate_hz",
                 "resolution", "max_range", "oracle_scan_rate_hz", "oracle_stride_px", "replan_period_s",
                 "coverage_period_s", "stuck_after_s", "no_init_after_s", "coverage_samples", "surface_samples",
-                "renderer", "init_speed", "scale_flight_m")
+                "renderer", "init_speed", "scale_flight_m", "oracle_follower", "oracle_travel_heading")
         return {k: getattr(self, k) for k in keys}

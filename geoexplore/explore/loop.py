@@ -124,20 +124,32 @@ class Explorer:
         vcfg = cfg.viewpoint or (ViewpointConfig(radii=(1.5, 3.0, 5.0), heights=(0.0, -1.0, 1.0),
                                                  max_range=min(self.max_range, 10.0)) if large else ViewpointConfig())
         self.frontiers = FrontierTracker(fcfg, vcfg, camera=self.camera, T_body_cam=T_BODY_CAM)
+        fol = cfg.follower
+        drone_limits = cfg.mode == "oracle" and cfg.oracle_follower == "drone"
+        if fol is None:
+            if drone_limits:
+                # no SLAM to protect: the drone's own yaw rate and speed, turning while it flies
+                fol = FollowerConfig.without_slam(cfg.drone or DroneConfig())
+            elif large and cfg.mode == "oracle":
+                # the oracle has no motion blur or tracking to lose: full speed in a large world
+                fol = FollowerConfig(cruise_speed=1.5)
+            else:
+                fol = FollowerConfig()
         if planner is None:
             # slam mode plans with a wider berth: the sparse SLAM map barely sees thin structures (the
             # room's 6 cm ladder rails are mostly cleared by rays to the wall behind), and 0.1 m grazed a
             # rail on every seed where 0.25 m did not
-            margin = {"path_margin": SLAM_PATH_MARGIN} if cfg.mode == "slam" else {}
-            pc = cfg.policy_config or PolicyConfig(seed=cfg.seed + 1, rrt=RRTStarConfig(time_budget_s=None), **margin)
+            pc_kw = {"path_margin": SLAM_PATH_MARGIN} if cfg.mode == "slam" else {}
+            if drone_limits:  # (also with a given follower)
+                # the tour's leg times with the limits the follower flies by: it yaws while it flies, so
+                # a leg takes about max(distance / v, |yaw change| / yaw rate) (FUEL's model)
+                pc_kw.update(v_max=fol.cruise_speed, yaw_rate_max=fol.yaw_rate_max,
+                             travel_heading=cfg.oracle_travel_heading)
+            pc = cfg.policy_config or PolicyConfig(seed=cfg.seed + 1, rrt=RRTStarConfig(time_budget_s=None), **pc_kw)
             planner = make_planner(cfg.policy, pc)
         elif not isinstance(planner, Planner):
             raise ExploreError(f"planner must have a name and a plan(snapshot) method, got {type(planner).__name__}")
         self.planner = planner
-        fol = cfg.follower
-        if fol is None:
-            # the oracle has no motion blur or tracking to lose: full speed in a large world
-            fol = FollowerConfig(cruise_speed=1.5) if (large and cfg.mode == "oracle") else FollowerConfig()
         self.follower = PathFollower(fol)
         self.reward = RewardTracker()
         self.dead_reckoning = DeadReckoning(start[:3, 3], use_altitude=False)

@@ -18,8 +18,11 @@ the bumper rather than from control theory:
   tracking is back (then it asks for a replan: the pose may have jumped on relocalisation).
 
 Commands are within the limits of :class:`FollowerConfig` (speed, climb rate, yaw rate,
-acceleration). Linear velocities are expressed in the body frame through the heading only:
-the drone levels itself, as the AR.Drone's ``/cmd_vel`` assumes.
+acceleration). Without SLAM (the exploration loop's oracle mode) the SLAM rules are not needed:
+:meth:`FollowerConfig.without_slam` takes the drone's own limits (full yaw rate at any speed,
+full speed) and turns toward the goal's yaw while flying, in time to face it on arrival.
+Linear velocities are expressed in the body frame through the heading only: the drone levels
+itself, as the AR.Drone's ``/cmd_vel`` assumes.
 """
 
 from __future__ import annotations
@@ -81,6 +84,16 @@ class FollowerConfig:
         Spacing of the remembered positions, metres.
     history_length : int
         Remembered positions (for retracing).
+    turn_speed_floor : float
+        Speed factor at a heading error of pi (in (0, 1]): the speed is scaled by
+        ``max(turn_speed_floor, 0.5 + 0.5 cos(err))``; 1 = never slow down to turn.
+    early_goal_yaw : bool
+        Turn toward the goal's yaw as soon as the time left on the path (at the commanded speed)
+        is no longer than the turn takes at ``yaw_rate_max`` (plus ``yaw_lead_s``), instead of only
+        in the last ``yaw_blend_distance``: the drone yaws while it flies and arrives facing the
+        goal. Once started, the goal's yaw is kept to the end of the path.
+    yaw_lead_s : float
+        ``early_goal_yaw``: seconds of margin on the turn (the yaw response's lag), s.
     """
 
     v_max: float = 1.5
@@ -102,6 +115,43 @@ class FollowerConfig:
     retrace_max: float = 5.0
     history_spacing: float = 0.1
     history_length: int = 300
+    turn_speed_floor: float = 0.3
+    early_goal_yaw: bool = False
+    yaw_lead_s: float = 0.5
+
+    @classmethod
+    def without_slam(cls, drone=None, **overrides) -> FollowerConfig:
+        """The follower for a drone that flies by a true pose (no monocular SLAM to protect).
+
+        The drone's own limits replace the SLAM-protecting ones: yaw rate up to the drone's
+        ``max_yaw_rate`` at any speed (also in place), cruise at its ``max_speed``, commands that
+        change as fast as its ``max_accel`` (at 1.5 m/s the default 2 m/s² carried the drone
+        0.3 m off a new path into the room's pillar), no slowing down to turn, and the turn to
+        the goal's yaw starts in flight (``early_goal_yaw``).
+
+        Parameters
+        ----------
+        drone : DroneConfig, optional
+            The simulated drone's limits (default :class:`~geoexplore.sim.drone.DroneConfig`).
+        **overrides
+            Any other field of :class:`FollowerConfig`.
+        """
+        if drone is None:
+            from geoexplore.sim.drone import DroneConfig
+
+            drone = DroneConfig()
+        w, v = float(drone.max_yaw_rate), float(drone.max_speed)
+        kw = {"yaw_rate_max": w, "yaw_rate_hover": w, "v_max": v, "cruise_speed": v,
+              "vz_max": float(drone.max_vertical_speed),
+              "a_max": float(drone.max_accel), "turn_speed_floor": 1.0,
+              "early_goal_yaw": True}
+        kw.update(overrides)
+        return cls(**kw)
+
+    @property
+    def slam_safe(self) -> bool:
+        """True when turning is limited by speed as monocular SLAM needs (the default)."""
+        return self.yaw_rate_hover < self.yaw_rate_max
 
     def __post_init__(self):
         for name in ("v_max", "vz_max", "yaw_rate_max", "a_max", "cruise_speed", "lookahead", "goal_tolerance",
@@ -112,6 +162,10 @@ class FollowerConfig:
             raise PlanningError(f"cruise_speed {self.cruise_speed} exceeds v_max {self.v_max}")
         if self.history_length < 2:
             raise PlanningError(f"history_length must be >= 2, got {self.history_length}")
+        if not 0.0 < self.turn_speed_floor <= 1.0:
+            raise PlanningError(f"turn_speed_floor must be in (0, 1], got {self.turn_speed_floor}")
+        if not (self.yaw_rate_hover >= 0 and self.yaw_per_speed >= 0 and self.yaw_lead_s >= 0):
+            raise PlanningError("yaw_rate_hover, yaw_per_speed and yaw_lead_s must be >= 0")
 
 
 class FollowerMode(enum.Enum):
@@ -144,6 +198,7 @@ class PathFollower:
         self._retrace: list | None = None
         self._retraced = 0.0
         self._was_colliding = False
+        self._goal_yaw_on = False  # early_goal_yaw: the turn to the goal's yaw has started on this path
 
     # ----------------------------------------------------------------- path
     def set_path(self, path: Path) -> None:
@@ -154,6 +209,7 @@ class PathFollower:
         seg = np.linalg.norm(np.diff(path.waypoints, axis=0), axis=1)
         self._cum = np.concatenate([[0.0], np.cumsum(seg)])
         self._s = 0.0
+        self._goal_yaw_on = False
         self.needs_replan = False
         if self.mode in (FollowerMode.IDLE, FollowerMode.FOLLOW):
             self.mode = FollowerMode.FOLLOW
@@ -267,14 +323,19 @@ class PathFollower:
             if np.linalg.norm(W[iv] - p) < 2.0 * cfg.lookahead:
                 speed = min(speed, max(0.3, cfg.cruise_speed * (0.5 + 0.5 * cos_turn)))
         # desired heading: along travel, the goal's yaw near the end
-        if left <= cfg.yaw_blend_distance:
-            yaw_des = float(self.path.yaws[-1])
+        goal_yaw = float(self.path.yaws[-1])
+        if cfg.early_goal_yaw and not self._goal_yaw_on:
+            # start the turn when the flight left is no longer than the turn (the drone yaws as it flies)
+            turn_s = abs(float(wrap_angle(goal_yaw - yaw))) / cfg.yaw_rate_max + cfg.yaw_lead_s
+            self._goal_yaw_on = left <= speed * turn_s
+        if left <= cfg.yaw_blend_distance or self._goal_yaw_on:
+            yaw_des = goal_yaw
         elif np.hypot(direction[0], direction[1]) > 0.3:
             yaw_des = float(np.arctan2(direction[1], direction[0]))
         else:
             yaw_des = yaw  # climbing almost vertically: keep heading
         err = float(wrap_angle(yaw_des - yaw))
-        speed *= max(0.3, 0.5 + 0.5 * np.cos(err))  # slow down to turn, never stop to turn
+        speed *= max(cfg.turn_speed_floor, 0.5 + 0.5 * np.cos(err))  # slow down to turn, never stop to turn
         v = speed * direction
         w = cfg.yaw_gain * err
         return v, w

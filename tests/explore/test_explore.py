@@ -84,6 +84,27 @@ def test_config_is_validated():
         ExploreConfig(seed=-1)
     with pytest.raises(ExploreError, match="max_time_s"):
         ExploreConfig(max_time_s=float("nan"))
+    with pytest.raises(ExploreError, match="oracle_follower"):
+        ExploreConfig(oracle_follower="fast")
+
+
+def test_oracle_flies_by_the_drone_limits_and_slam_by_the_slam_safe_ones(room):
+    from geoexplore.planning.follower import FollowerConfig
+    from geoexplore.sim.drone import DroneConfig
+
+    drone = DroneConfig()
+    ex = Explorer(ExploreConfig(world="room", mode="oracle", max_time_s=1.0), world=room)
+    fol, pc = ex.follower.config, ex.planner.config
+    assert fol == FollowerConfig.without_slam(drone)
+    assert (fol.yaw_rate_max, fol.yaw_rate_hover, fol.cruise_speed) == (drone.max_yaw_rate, drone.max_yaw_rate,
+                                                                          drone.max_speed)
+    # the tour's leg times use the limits the follower flies by, and FUEL's leg model (it yaws in flight)
+    assert (pc.v_max, pc.yaw_rate_max, pc.travel_heading) == (fol.cruise_speed, fol.yaw_rate_max, False)
+    old = Explorer(ExploreConfig(world="room", mode="oracle", max_time_s=1.0, oracle_follower="slam"), world=room)
+    assert old.follower.config == FollowerConfig() and old.planner.config.yaw_rate_max == 1.0
+    slam = Explorer(ExploreConfig(world="room", mode="slam", max_time_s=1.0), world=room)
+    assert slam.follower.config == FollowerConfig() and slam.follower.config.slam_safe
+    assert slam.planner.config.travel_heading and slam.planner.config.yaw_rate_max == 1.0
 
 
 def test_unknown_world_is_a_clear_error():

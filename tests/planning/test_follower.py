@@ -139,3 +139,67 @@ def test_commands_never_exceed_the_limits(waypoints, yaw0, events, cruise):
         if prev is not None and e == "ok" and f.mode == FollowerMode.FOLLOW:
             assert np.linalg.norm(v - prev) <= cfg.a_max * DT + 1e-6 or np.linalg.norm(v) < 1e-12
         prev = v
+
+
+def test_without_slam_takes_the_drone_limits_and_slam_keeps_its_own():
+    from geoexplore.sim.drone import DroneConfig
+
+    drone = DroneConfig(max_yaw_rate=1.2, max_speed=1.4, max_vertical_speed=0.8, max_accel=3.0)
+    cfg = FollowerConfig.without_slam(drone)
+    assert (cfg.yaw_rate_max, cfg.yaw_rate_hover, cfg.v_max, cfg.cruise_speed, cfg.vz_max, cfg.a_max) == (
+        1.2, 1.2, 1.4, 1.4, 0.8, 3.0)
+    assert cfg.turn_speed_floor == 1.0 and cfg.early_goal_yaw and not cfg.slam_safe
+    assert FollowerConfig.without_slam(drone, cruise_speed=1.0).cruise_speed == 1.0
+    slam = FollowerConfig()  # what slam mode flies by: unchanged SLAM-safe limits
+    assert slam.slam_safe and (slam.yaw_rate_hover, slam.yaw_per_speed, slam.cruise_speed) == (0.15, 0.8, 1.0)
+    assert slam.turn_speed_floor == 0.3 and not slam.early_goal_yaw
+    with pytest.raises(PlanningError, match="turn_speed_floor"):
+        FollowerConfig(turn_speed_floor=0.0)
+
+
+def _time_to_goal(cfg, yaw0, goal_yaw):
+    f = PathFollower(cfg)
+    W = np.array([[0, 0, 1.0], [5, 0, 1.0]])
+    f.set_path(Path(W, [0.0, goal_yaw]))
+    p, yaw, log = fly(f, W[0].copy(), yaw0, 2000)
+    assert f.done and np.linalg.norm(p - W[-1]) <= cfg.goal_tolerance + 0.05
+    for _, _, cmd, _ in log:
+        assert_within_limits(cfg, cmd)
+    return len(log) * DT, yaw, log
+
+
+def test_without_slam_turns_in_flight_and_arrives_facing_the_goal_sooner():
+    # starts facing away from the path, the goal faces sideways: the SLAM-safe follower turns slowly
+    # at low speed and only in the last metre; the drone-limit one turns at full rate while it flies
+    fast = FollowerConfig.without_slam()
+    t_fast, yaw_fast, log = _time_to_goal(fast, np.pi, np.pi / 2)
+    t_slow, yaw_slow, _ = _time_to_goal(FollowerConfig(), np.pi, np.pi / 2)
+    assert abs(float(np.angle(np.exp(1j * (yaw_fast - np.pi / 2))))) < 0.1  # faces the goal on arrival
+    assert t_fast < 0.6 * t_slow
+    # the turn to the goal's yaw began more than yaw_blend_distance before the end, in flight
+    x_turn = next(p[0] for p, y, c, v in log if p[0] > 1.0 and c.yaw_rate > 0.2)
+    assert x_turn < 5.0 - fast.yaw_blend_distance - 0.5
+    # and it never slowed down to turn once at cruise speed
+    speeds = np.array([np.linalg.norm(v) for *_, v in log])
+    cruise = speeds >= 0.99 * fast.cruise_speed
+    first, last = np.argmax(cruise), len(cruise) - 1 - np.argmax(cruise[::-1])
+    assert cruise[first:last].mean() > 0.9
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.lists(st.tuples(st.floats(-5, 5), st.floats(-5, 5), st.floats(0.3, 3)), min_size=2, max_size=5),
+       st.floats(-np.pi, np.pi), st.floats(-np.pi, np.pi))
+def test_without_slam_commands_stay_within_the_drone_limits(waypoints, yaw0, goal_yaw):
+    from geoexplore.sim.drone import DroneConfig
+
+    drone = DroneConfig()
+    cfg = FollowerConfig.without_slam(drone)
+    f = PathFollower(cfg)
+    W = np.array(waypoints)
+    f.set_path(Path(W, np.r_[np.zeros(len(W) - 1), goal_yaw]))
+    p, yaw = W[0] + 0.1, yaw0
+    for k in range(150):
+        cmd = f.command(k * DT, pose(p, yaw))
+        assert abs(cmd.yaw_rate) <= drone.max_yaw_rate + 1e-9
+        assert np.hypot(cmd.vx, cmd.vy) <= drone.max_speed + 1e-9 and abs(cmd.vz) <= drone.max_vertical_speed + 1e-9
+        p, yaw, _ = integrate(p, yaw, cmd)
