@@ -15,7 +15,7 @@ Voxels are named by their linear domain key ``lin = rx + nx (ry + ny rz)``
 import numpy as np
 from numba import njit
 
-from geoexplore.mapping.raycast import UNKNOWN, line_of_sight_free, table_lookup
+from geoexplore.mapping.raycast import UNKNOWN, camera_at, in_view, line_of_sight_free, table_lookup
 
 NONE = np.int32(-2)
 BLOCK_SHIFT = 2  # 4 voxels per block side: frontier voxels lie on surfaces, small blocks waste less
@@ -541,36 +541,14 @@ def frustum_counts(cand, yaw, t_lo, t_hi, targets, R_bc, t_bc, intr, max_range):
     """
     nc = cand.shape[0]
     out = np.zeros(nc, np.int64)
-    fx, fy, cx, cy, w, h = intr[0], intr[1], intr[2], intr[3], intr[4], intr[5]
     r2max = max_range * max_range * (1.0 + 1e-9) + 1e-12
     rwc = np.empty((3, 3))
     for i in range(nc):
-        c = np.cos(yaw[i])
-        s = np.sin(yaw[i])
-        for a in range(3):
-            rwc[0, a] = c * R_bc[0, a] - s * R_bc[1, a]
-            rwc[1, a] = s * R_bc[0, a] + c * R_bc[1, a]
-            rwc[2, a] = R_bc[2, a]
-        ox = cand[i, 0] + c * t_bc[0] - s * t_bc[1]
-        oy = cand[i, 1] + s * t_bc[0] + c * t_bc[1]
-        oz = cand[i, 2] + t_bc[2]
+        ox, oy, oz = camera_at(cand[i, 0], cand[i, 1], cand[i, 2], yaw[i], R_bc, t_bc, rwc)
         g = 0
         for j in range(t_lo[i], t_hi[i]):
-            rx = targets[j, 0] - ox
-            ry = targets[j, 1] - oy
-            rz = targets[j, 2] - oz
-            if rx * rx + ry * ry + rz * rz > r2max:
-                continue
-            pcx = rwc[0, 0] * rx + rwc[1, 0] * ry + rwc[2, 0] * rz
-            pcy = rwc[0, 1] * rx + rwc[1, 1] * ry + rwc[2, 1] * rz
-            pcz = rwc[0, 2] * rx + rwc[1, 2] * ry + rwc[2, 2] * rz
-            if pcz <= 0.0:
-                continue
-            u = fx * pcx / pcz + cx
-            v = fy * pcy / pcz + cy
-            if u < -0.5 - 1e-6 or u > w - 0.5 + 1e-6 or v < -0.5 - 1e-6 or v > h - 0.5 + 1e-6:
-                continue
-            g += 1
+            if in_view(targets[j, 0] - ox, targets[j, 1] - oy, targets[j, 2] - oz, rwc, r2max, 0.0, intr, 1e-6):
+                g += 1
         out[i] = g
     return out
 
@@ -625,36 +603,16 @@ def _gain_at_least(i, need, cand, yaw, t_lo, t_hi, targets, R_bc, t_bc, intr, ma
     Stopping early is what makes the branch and bound cheap: most candidates
     fall behind the k-th best gain after a fraction of their targets.
     """
-    fx, fy, cx, cy, w, h = intr[0], intr[1], intr[2], intr[3], intr[4], intr[5]
+    r2max = max_range * max_range
     k0, k1, k2 = kmin[0], kmin[1], kmin[2]
     R0, R1, R2 = kmax[0] - k0, kmax[1] - k1, kmax[2] - k2
     nbx, nby = nb[0], nb[1]
     hmask = tkeys.shape[0] - 1
-    c = np.cos(yaw[i])
-    s = np.sin(yaw[i])
-    for a in range(3):
-        rwc[0, a] = c * R_bc[0, a] - s * R_bc[1, a]
-        rwc[1, a] = s * R_bc[0, a] + c * R_bc[1, a]
-        rwc[2, a] = R_bc[2, a]
-    ox = cand[i, 0] + c * t_bc[0] - s * t_bc[1]
-    oy = cand[i, 1] + s * t_bc[0] + c * t_bc[1]
-    oz = cand[i, 2] + t_bc[2]
+    ox, oy, oz = camera_at(cand[i, 0], cand[i, 1], cand[i, 2], yaw[i], R_bc, t_bc, rwc)
     # first the frustum (cheap), then the walks: give up once the targets left in the frustum cannot reach need
     nf = 0
     for j in range(t_lo[i], t_hi[i]):
-        rx = targets[j, 0] - ox
-        ry = targets[j, 1] - oy
-        rz = targets[j, 2] - oz
-        if rx * rx + ry * ry + rz * rz > max_range * max_range:
-            continue
-        pcx = rwc[0, 0] * rx + rwc[1, 0] * ry + rwc[2, 0] * rz
-        pcy = rwc[0, 1] * rx + rwc[1, 1] * ry + rwc[2, 1] * rz
-        pcz = rwc[0, 2] * rx + rwc[1, 2] * ry + rwc[2, 2] * rz
-        if pcz <= 1e-9:
-            continue
-        u = fx * pcx / pcz + cx
-        v = fy * pcy / pcz + cy
-        if u < -0.5 or u > w - 0.5 or v < -0.5 or v > h - 0.5:
+        if not in_view(targets[j, 0] - ox, targets[j, 1] - oy, targets[j, 2] - oz, rwc, r2max, 1e-9, intr, 0.0):
             continue
         infr[nf] = j
         nf += 1

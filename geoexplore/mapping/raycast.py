@@ -634,6 +634,41 @@ def segment_first_hit(starts, ends, res, inv_res, kmin, kmax, nb, tkeys, tvals, 
 
 
 @njit(cache=True, inline="always")
+def camera_at(px, py, pz, yaw, R_bc, t_bc, rwc):
+    """Camera of a body at (px, py, pz) m with heading ``yaw`` rad: fills ``rwc`` (3, 3) with R_wc, returns its centre.
+
+    R_wb = Rz(yaw), R_wc = R_wb R_bc and t_wc = p + R_wb t_bc; shared by the gain kernels.
+    """
+    c = np.cos(yaw)
+    s = np.sin(yaw)
+    for a in range(3):
+        rwc[0, a] = c * R_bc[0, a] - s * R_bc[1, a]
+        rwc[1, a] = s * R_bc[0, a] + c * R_bc[1, a]
+        rwc[2, a] = R_bc[2, a]
+    return px + c * t_bc[0] - s * t_bc[1], py + s * t_bc[0] + c * t_bc[1], pz + t_bc[2]
+
+
+@njit(cache=True, inline="always")
+def in_view(rx, ry, rz, rwc, r2max, min_depth, intr, tol):
+    """Whether the world offset (rx, ry, rz) m from the camera centre projects into the image.
+
+    Within range (|r|^2 <= r2max), in front (depth > min_depth) and inside the image widened
+    by ``tol`` pixels; ``rwc`` is R_wc (3, 3), ``intr`` = (fx, fy, cx, cy, width, height).
+    """
+    if rx * rx + ry * ry + rz * rz > r2max:
+        return False
+    # p_cam = R_wc^T r
+    pcx = rwc[0, 0] * rx + rwc[1, 0] * ry + rwc[2, 0] * rz
+    pcy = rwc[0, 1] * rx + rwc[1, 1] * ry + rwc[2, 1] * rz
+    pcz = rwc[0, 2] * rx + rwc[1, 2] * ry + rwc[2, 2] * rz
+    if pcz <= min_depth:
+        return False
+    u = intr[0] * pcx / pcz + intr[2]
+    v = intr[1] * pcy / pcz + intr[3]
+    return not (u < -0.5 - tol or u > intr[4] - 0.5 + tol or v < -0.5 - tol or v > intr[5] - 0.5 + tol)
+
+
+@njit(cache=True, inline="always")
 def line_of_sight_free(ox, oy, oz, tx, ty, tz, res, inv_res, k0, k1, k2, R0, R1, R2, nbx, nby, hmask, tkeys, tvals,
                        blocks) -> bool:
     """True when the voxel walk (3D DDA) from (ox, oy, oz) to (tx, ty, tz) passes free voxels only.
@@ -735,39 +770,17 @@ def view_gains(cand, yaw, t_lo, t_hi, targets, R_bc, t_bc, intr, max_range, res,
     """
     nc = cand.shape[0]
     out = np.zeros(nc, np.int64)
-    fx, fy, cx, cy, w, h = intr[0], intr[1], intr[2], intr[3], intr[4], intr[5]
+    r2max = max_range * max_range
     k0, k1, k2 = kmin[0], kmin[1], kmin[2]
     R0, R1, R2 = kmax[0] - k0, kmax[1] - k1, kmax[2] - k2
     nbx, nby = nb[0], nb[1]
     hmask = tkeys.shape[0] - 1
     rwc = np.empty((3, 3))
     for i in range(nc):
-        c = np.cos(yaw[i])
-        s = np.sin(yaw[i])
-        # R_wb = Rz(yaw); R_wc = R_wb R_bc; t_wc = p + R_wb t_bc
-        for a in range(3):
-            rwc[0, a] = c * R_bc[0, a] - s * R_bc[1, a]
-            rwc[1, a] = s * R_bc[0, a] + c * R_bc[1, a]
-            rwc[2, a] = R_bc[2, a]
-        ox = cand[i, 0] + c * t_bc[0] - s * t_bc[1]
-        oy = cand[i, 1] + s * t_bc[0] + c * t_bc[1]
-        oz = cand[i, 2] + t_bc[2]
+        ox, oy, oz = camera_at(cand[i, 0], cand[i, 1], cand[i, 2], yaw[i], R_bc, t_bc, rwc)
         g = 0
         for j in range(t_lo[i], t_hi[i]):
-            rx = targets[j, 0] - ox
-            ry = targets[j, 1] - oy
-            rz = targets[j, 2] - oz
-            if rx * rx + ry * ry + rz * rz > max_range * max_range:
-                continue
-            # p_cam = R_wc^T rel
-            pcx = rwc[0, 0] * rx + rwc[1, 0] * ry + rwc[2, 0] * rz
-            pcy = rwc[0, 1] * rx + rwc[1, 1] * ry + rwc[2, 1] * rz
-            pcz = rwc[0, 2] * rx + rwc[1, 2] * ry + rwc[2, 2] * rz
-            if pcz <= 1e-9:
-                continue
-            u = fx * pcx / pcz + cx
-            v = fy * pcy / pcz + cy
-            if u < -0.5 or u > w - 0.5 or v < -0.5 or v > h - 0.5:
+            if not in_view(targets[j, 0] - ox, targets[j, 1] - oy, targets[j, 2] - oz, rwc, r2max, 1e-9, intr, 0.0):
                 continue
             # line of sight through free voxels only, the target's own voxel excluded
             if line_of_sight_free(ox, oy, oz, targets[j, 0], targets[j, 1], targets[j, 2], res, inv_res, k0, k1, k2,
@@ -946,35 +959,15 @@ def view_gains_bits(cand, yaw, t_lo, t_hi, targets, R_bc, t_bc, intr, max_range,
     """
     nc = cand.shape[0]
     out = np.zeros(nc, np.int64)
-    fx, fy, cx, cy, w, h = intr[0], intr[1], intr[2], intr[3], intr[4], intr[5]
+    r2max = max_range * max_range
     k0, k1, k2 = kmin[0], kmin[1], kmin[2]
     R0, R1, R2 = kmax[0] - k0, kmax[1] - k1, kmax[2] - k2
     rwc = np.empty((3, 3))
     for i in range(nc):
-        c = np.cos(yaw[i])
-        s = np.sin(yaw[i])
-        for a in range(3):
-            rwc[0, a] = c * R_bc[0, a] - s * R_bc[1, a]
-            rwc[1, a] = s * R_bc[0, a] + c * R_bc[1, a]
-            rwc[2, a] = R_bc[2, a]
-        ox = cand[i, 0] + c * t_bc[0] - s * t_bc[1]
-        oy = cand[i, 1] + s * t_bc[0] + c * t_bc[1]
-        oz = cand[i, 2] + t_bc[2]
+        ox, oy, oz = camera_at(cand[i, 0], cand[i, 1], cand[i, 2], yaw[i], R_bc, t_bc, rwc)
         g = 0
         for j in range(t_lo[i], t_hi[i]):
-            rx = targets[j, 0] - ox
-            ry = targets[j, 1] - oy
-            rz = targets[j, 2] - oz
-            if rx * rx + ry * ry + rz * rz > max_range * max_range:
-                continue
-            pcx = rwc[0, 0] * rx + rwc[1, 0] * ry + rwc[2, 0] * rz
-            pcy = rwc[0, 1] * rx + rwc[1, 1] * ry + rwc[2, 1] * rz
-            pcz = rwc[0, 2] * rx + rwc[1, 2] * ry + rwc[2, 2] * rz
-            if pcz <= 1e-9:
-                continue
-            u = fx * pcx / pcz + cx
-            v = fy * pcy / pcz + cy
-            if u < -0.5 or u > w - 0.5 or v < -0.5 or v > h - 0.5:
+            if not in_view(targets[j, 0] - ox, targets[j, 1] - oy, targets[j, 2] - oz, rwc, r2max, 1e-9, intr, 0.0):
                 continue
             if _blocked_near_target(ox, oy, oz, targets[j, 0], targets[j, 1], targets[j, 2], res, inv_res, k0, k1,
                                     k2, R0, R1, R2, bits, 12):
