@@ -83,6 +83,10 @@ class ExploreConfig:
     oracle_travel_heading : bool
         ``oracle_follower="drone"``: the policy's ``travel_heading`` leg times (turn to the direction
         of travel, then to the viewpoint's yaw) instead of FUEL's ``max(distance / v, |Δyaw| / w)``.
+    landmark_obstacles : int
+        slam mode: a voxel hit by the map points of this many keyframe scans stays an obstacle for
+        the planner even when later free-space rays clear it in the map (thin structures such as
+        ladder rails give few points, and rays to the wall behind clear their voxels); 0 turns it off.
     keep_trajectory_every : int
         Keep every k-th step's poses in memory for the trajectory files (bounded memory).
     drone, follower, frontier, viewpoint, policy_config, slam, alignment : frozen configs
@@ -114,6 +118,7 @@ class ExploreConfig:
     look_around_rate: float = 0.5
     oracle_follower: str = "drone"
     oracle_travel_heading: bool = False
+    landmark_obstacles: int = 3
     keep_trajectory_every: int = 1
     drone: object = None
     follower: object = None
@@ -137,6 +142,8 @@ class ExploreConfig:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ExploreError(f"{name} must be a finite number > 0, got {v!r}")
+        if not (isinstance(self.landmark_obstacles, int) and self.landmark_obstacles >= 0):
+            raise ExploreError(f"landmark_obstacles must be an int >= 0, got {self.landmark_obstacles!r}")
         for name in ("coverage_samples", "surface_samples", "keep_trajectory_every"):
             v = getattr(self, name)
             if isinstance(v, bool) or int(v) != v or v < 1:
@@ -186,5 +193,6 @@ class ExploreConfig:
         keys = ("world", "mode", "real_life", "policy", "seed", "max_time_s", "frame_rate_hz", "alignment_rate_hz",
                 "resolution", "max_range", "oracle_scan_rate_hz", "oracle_stride_px", "replan_period_s",
                 "coverage_period_s", "stuck_after_s", "no_init_after_s", "coverage_samples", "surface_samples",
-                "renderer", "init_speed", "scale_flight_m", "oracle_follower", "oracle_travel_heading")
+                "renderer", "init_speed", "scale_flight_m", "oracle_follower", "oracle_travel_heading",
+                "landmark_obstacles")
         return {k: getattr(self, k) for k in keys}

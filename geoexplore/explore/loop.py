@@ -191,6 +191,8 @@ class Explorer:
         self._failed = False
         self._recovering = False  # a back-off or retrace ran since the last replan
         self._last_points = np.zeros((0, 3))
+        self._hit_scans: dict = {}  # slam mode: packed voxel key -> keyframe scans whose points hit it
+        self._landmarks: list = []  # voxel centres that stay obstacles for the planner
         self._est = start.copy() if self.slam is None else None
         self._last_est = start.copy()
         self._ever_aligned = False
@@ -245,6 +247,22 @@ class Explorer:
         self.points_dropped_nan += r.n_nan + scan.n_nan
         self.points_dropped_outside += r.n_outside + scan.n_outside
         self._last_points = np.asarray(scan.points)
+        if self.slam is not None and self.config.landmark_obstacles > 0 and len(scan.points):
+            self._count_landmarks(np.asarray(scan.points))
+
+    def _count_landmarks(self, points: np.ndarray) -> None:
+        """Count the keyframe scans that hit each voxel; those reaching ``landmark_obstacles`` become obstacles.
+
+        A map point seen by several keyframes is a surface the map may later lose to free rays
+        that pass through a sparsely sampled thin structure; the planner keeps avoiding it.
+        """
+        keys = np.unique(self.map.keys_of(points), axis=0)
+        need = self.config.landmark_obstacles
+        for k in map(tuple, keys.tolist()):
+            n = self._hit_scans.get(k, 0) + 1
+            self._hit_scans[k] = n
+            if n == need:
+                self._landmarks.append(k)
 
     def _insert_free(self, origin, ends, bin_m: float = 0.25) -> list:
         """Free-only rays of different lengths: one insert per length bin, with the bin's lower edge as
@@ -527,7 +545,14 @@ class Explorer:
 
         return PlannerSnapshot(t, T_world_body, self.map.snapshot(), self.omega, frontiers=self.frontiers.frontiers,
                                points=self._last_points, colliding=bool(colliding), tracking=tracking,
+                               obstacles=self._landmark_points(),
                                map_version=self.map.scan_count)
+
+    def _landmark_points(self) -> np.ndarray:
+        """(k, 3) centres of the landmark voxels (slam mode), world frame, metres."""
+        if not self._landmarks:
+            return np.zeros((0, 3))
+        return self.map.centers_of(np.array(self._landmarks, dtype=np.int64))
 
     def _replan(self, t, T, colliding, tracking) -> None:
         from geoexplore.messages import VelocityCommand

@@ -147,6 +147,7 @@ class CollisionChecker:
         self._request = self._fcl.CollisionRequest()
         # sorted _pack_chunked keys of the occupied voxels in the trees (grouped by chunk)
         self._keys = np.zeros(0, dtype=np.int64)
+        self._sticky = np.zeros(0, dtype=np.int64)  # sorted keys that stay obstacles whatever the map says
         self._chunks: dict[tuple, object] = {}  # chunk index -> fcl CollisionObject(OcTree)
         self._dirty: set = set()  # chunks whose voxels changed since their tree was built
         self._chunk_m = None  # chunk edge, metres
@@ -233,6 +234,29 @@ class CollisionChecker:
         self._bind_unknown()
         return self
 
+    def add_obstacles(self, keys) -> int:
+        """Voxels (k, 3) int that block from now on, whatever the map later says of them.
+
+        For structure the map is known to lose: in slam mode, the voxels of well-observed SLAM
+        landmarks (thin rails give few points, and free-space rays to the wall behind them clear
+        their voxels). Keys already added are ignored; returns how many are new.
+        """
+        idx = np.asarray(keys, dtype=np.int64).reshape(-1, 3)
+        if not len(idx):
+            return 0
+        if idx.min() < -_OCTO_OFFSET or idx.max() >= _OCTO_OFFSET:
+            raise PlanningError("obstacle voxel index out of OctoMap's 16-bit key range")
+        if self._resolution is None:
+            raise PlanningError("add_obstacles needs a bound map: call update() first")
+        ck = np.unique(_pack_chunked(idx))
+        ck = ck[~_in_sorted(self._sticky, ck)]
+        if len(ck):
+            self._sticky = np.union1d(self._sticky, ck)
+            new = ck[~_in_sorted(self._keys, ck)]
+            if len(new):
+                self._sync_occupied(gone=np.zeros(0, dtype=np.int64), new=new)
+        return int(len(ck))
+
     def _apply_changes(self, keys: np.ndarray, occupied: np.ndarray) -> None:
         """Apply occupancy changes in order: voxel ``keys[i]`` (k, 3) became occupied (``occupied[i]``) or not.
 
@@ -248,7 +272,8 @@ class CollisionChecker:
         last[:-1] = ck[1:] != ck[:-1]
         ck, occ = ck[last], occ[last]
         have = _in_sorted(self._keys, ck)
-        self._sync_occupied(gone=ck[~occ & have], new=ck[occ & ~have])
+        gone = ck[~occ & have]
+        self._sync_occupied(gone=gone[~_in_sorted(self._sticky, gone)], new=ck[occ & ~have])
 
     def _sync_occupied(self, idx: np.ndarray | None = None, gone=None, new=None) -> None:
         """Make the chunk trees match the occupied voxel indices ``idx`` (k, 3) int64 (k = floor(x / res)),
@@ -259,6 +284,8 @@ class CollisionChecker:
                 raise PlanningError(f"occupied voxel index out of OctoMap's 16-bit key range: "
                                     f"{idx.min()}..{idx.max()}")
             keys = np.sort(_pack_chunked(idx)) if len(idx) else np.zeros(0, dtype=np.int64)  # map keys are unique
+            if len(self._sticky):
+                keys = np.union1d(keys, self._sticky)
             gone = self._keys[~_in_sorted(keys, self._keys)]
             new = keys[~_in_sorted(self._keys, keys)]
         else:

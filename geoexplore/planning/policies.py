@@ -307,7 +307,11 @@ class FrontierPlanner:
         if self.checker is None or self.checker.omega != snapshot.omega:
             self.checker = CollisionChecker(snapshot.omega, self.collision_config())
         version = snapshot.map_version or getattr(snapshot.map, "scan_count", None)
-        return self.checker.update(snapshot.map, snapshot.position, map_version=version)
+        self.checker.update(snapshot.map, snapshot.position, map_version=version)
+        if len(snapshot.obstacles):
+            res = float(snapshot.map.resolution)
+            self.checker.add_obstacles(np.floor(snapshot.obstacles / res).astype(np.int64))
+        return self.checker
 
     def collision_config(self) -> CollisionConfig:
         """The checker's configuration (``PolicyConfig.collision``)."""

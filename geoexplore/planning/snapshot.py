@@ -61,6 +61,9 @@ class PlannerSnapshot:
         SLAM tracking state.
     map_version : int
         Increases whenever the map changed; lets planners cache derived structures.
+    obstacles : (k, 3) float64
+        World points whose voxels must be treated as obstacles even where the map says free
+        (slam mode: well-observed SLAM landmarks, see ``ExploreConfig.landmark_obstacles``); may be empty.
     """
 
     stamp: float
@@ -72,11 +75,13 @@ class PlannerSnapshot:
     colliding: bool = False
     tracking: TrackingStatus = TrackingStatus.OK
     map_version: int = 0
+    obstacles: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
 
     def __post_init__(self):
         object.__setattr__(self, "stamp", float(self.stamp))
         object.__setattr__(self, "T_world_body", _frozen(as_matrix(self.T_world_body, (4, 4), "T_world_body")))
         object.__setattr__(self, "points", _frozen(as_points(self.points, "points", allow_empty=True)))
+        object.__setattr__(self, "obstacles", _frozen(as_points(self.obstacles, "obstacles", allow_empty=True)))
         object.__setattr__(self, "frontiers", tuple(self.frontiers))
         if not isinstance(self.omega, Cuboid):
             raise PlanningError(f"omega must be a Cuboid, got {type(self.omega).__name__}")

@@ -11,7 +11,7 @@ from geoexplore.explore.oracle import Scan
 from geoexplore.explore.report import FILES, REQUIRED_FIELDS
 from geoexplore.messages import VelocityCommand
 from geoexplore.planning.policies import make_planner, register_planner
-from geoexplore.planning.snapshot import PlanFailure
+from geoexplore.planning.snapshot import PlanFailure, TrackingStatus
 
 SHORT = ExploreConfig(world="room", mode="oracle", max_time_s=3.0, seed=3)
 
@@ -86,6 +86,8 @@ def test_config_is_validated():
         ExploreConfig(max_time_s=float("nan"))
     with pytest.raises(ExploreError, match="oracle_follower"):
         ExploreConfig(oracle_follower="fast")
+    with pytest.raises(ExploreError, match="landmark_obstacles"):
+        ExploreConfig(landmark_obstacles=-1)
 
 
 def test_oracle_flies_by_the_drone_limits_and_slam_by_the_slam_safe_ones(room):
@@ -105,6 +107,22 @@ def test_oracle_flies_by_the_drone_limits_and_slam_by_the_slam_safe_ones(room):
     slam = Explorer(ExploreConfig(world="room", mode="slam", max_time_s=1.0), world=room)
     assert slam.follower.config == FollowerConfig() and slam.follower.config.slam_safe
     assert slam.planner.config.travel_heading and slam.planner.config.yaw_rate_max == 1.0
+
+
+def test_slam_landmarks_seen_by_enough_keyframe_scans_become_planner_obstacles():
+    from geoexplore.sim.world import load_world
+
+    ex = Explorer(ExploreConfig(world="room", mode="slam", max_time_s=1.0, landmark_obstacles=3),
+                  world=load_world("room"))
+    rail = np.array([[3.17, 0.27, 1.0], [3.17, 0.27, 1.3]])  # two points on the ladder's rail
+    stray = np.array([[0.0, 0.0, 2.0]])  # seen once only
+    for k in range(3):
+        ex._count_landmarks(np.vstack([rail, stray]) if k == 0 else rail)
+        obstacles = ex.snapshot(0.0, np.eye(4), False, TrackingStatus.OK).obstacles
+        assert len(obstacles) == (2 if k == 2 else 0)
+    np.testing.assert_array_equal(ex.map.keys_of(obstacles), ex.map.keys_of(rail))
+    ex._count_landmarks(rail)  # a fourth scan adds nothing new
+    assert len(ex.snapshot(0.0, np.eye(4), False, TrackingStatus.OK).obstacles) == 2
 
 
 def test_unknown_world_is_a_clear_error():

@@ -233,3 +233,30 @@ def test_chunked_keys_round_trip_and_group_by_chunk(idx):
     ref = sorted(range(len(K)), key=lambda i: (tuple(K[i] >> _CHUNK_BITS), tuple(K[i])))
     assert np.array_equal(np.sort(keys), keys[ref])
     assert len(np.unique(_chunk_of(keys))) == len({tuple(c) for c in (K >> _CHUNK_BITS).tolist()})
+
+
+@settings(max_examples=20, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), full_resync=st.booleans())
+def test_added_obstacles_stay_when_the_map_clears_them(seed, full_resync):
+    """Sticky voxels block like occupied ones, and neither a scan's delta nor a full re-read frees them."""
+    rng = np.random.default_rng(seed)
+    m = one_voxel_map()
+    c = CollisionChecker(ROOM, CollisionConfig(unknown_is_obstacle=False)).update(m, (1.0, 1.0, 1.0), m.scan_count)
+    sticky = rng.integers((15, 15, 10), (70, 70, 35), (int(rng.integers(1, 6)), 3))
+    assert c.add_obstacles(sticky) == len(np.unique(sticky, axis=0))
+    assert c.add_obstacles(sticky) == 0  # already there
+    centres = (sticky + 0.5) * 0.1
+    assert not c.are_states_valid(centres).any()
+    # rays through the sticky voxels and through the one occupied voxel, ending beyond their range
+    # (OctoMap's rule: clear up to the range, mark nothing): the map frees them all
+    origin = np.array([0.5, 0.5, 0.5])
+    for end in np.vstack([centres, [[2.05, 2.05, 2.05]]]):
+        d = float(np.linalg.norm(end - origin))
+        for _ in range(6):
+            m.insert_scan((origin + (end - origin) * (d + 2.0) / d)[None], origin, max_range=d + 1.0)
+    assert m.count_occupied() == 0 and (m.state_at(centres) == 0).all()
+    version = None if full_resync else m.scan_count
+    c.update(m, (1.0, 1.0, 1.0), version)
+    assert not c.are_states_valid(centres).any()
+    fresh = CollisionChecker(ROOM, CollisionConfig(unknown_is_obstacle=False)).update(m, (1.0, 1.0, 1.0))
+    assert fresh.are_states_valid(centres).all()
