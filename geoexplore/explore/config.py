@@ -87,7 +87,8 @@ class ExploreConfig:
         slam mode: a voxel hit by the map points of this many keyframe scans stays an obstacle for
         the planner even when later free-space rays clear it in the map (thin structures such as
         ladder rails give few points, and rays to the wall behind clear their voxels); 0 turns it off.
-        6 by measurement in the room: 3 closed passages with stray points (coverage 75-80 % at 130 s).
+        4 by measurement in the room: 3 closed passages with stray points (coverage 75-80 % at 130 s),
+        6 let the drone touch the ladder's top rung on seed 2.
     keep_trajectory_every : int
         Keep every k-th step's poses in memory for the trajectory files (bounded memory).
     drone, follower, frontier, viewpoint, policy_config, slam, alignment : frozen configs
@@ -119,7 +120,7 @@ class ExploreConfig:
     look_around_rate: float = 0.5
     oracle_follower: str = "drone"
     oracle_travel_heading: bool = False
-    landmark_obstacles: int = 6
+    landmark_obstacles: int = 4
     keep_trajectory_every: int = 1
     drone: object = None
     follower: object = None
