@@ -669,22 +669,21 @@ def in_view(rx, ry, rz, rwc, r2max, min_depth, intr, tol):
 
 
 @njit(cache=True, inline="always")
-def line_of_sight_free(ox, oy, oz, tx, ty, tz, res, inv_res, k0, k1, k2, R0, R1, R2, nbx, nby, hmask, tkeys, tvals,
-                       blocks) -> bool:
-    """True when the voxel walk (3D DDA) from (ox, oy, oz) to (tx, ty, tz) passes free voxels only.
+def _dda_start(ox, oy, oz, tx, ty, tz, res, inv_res, k0, k1, k2):
+    """Set-up of the 3D DDA from (ox, oy, oz) to (tx, ty, tz), metres (Amanatides & Woo).
 
-    The end voxel is excluded; unknown, occupied and outside-the-domain voxels block. Scalars
-    only, and inlined: a helper taking the map's arrays as a real call costs a refcount round
-    trip per array, which dominated the gain loops (``view_gains`` and the viewpoint layer's
-    branch and bound both call this). ``k0..k2`` = kmin, ``R0..R2`` = kmax - kmin, ``nbx, nby``
-    the block grid, ``hmask`` the hash table's mask.
+    Returns (length m, start voxel kx ky kz and end voxel ex ey ez relative to the key
+    origin (k0, k1, k2), steps stx sty stz in {-1, 0, 1}, ray parameters tmx tmy tmz of the
+    next voxel boundaries and their increments tdx tdy tdz, metres); length 0 when the
+    points coincide (the rest is then meaningless).
     """
     rx = tx - ox
     ry = ty - oy
     rz = tz - oz
     length = np.sqrt(rx * rx + ry * ry + rz * rz)
+    z = np.int64(0)
     if length <= 0.0:
-        return False
+        return 0.0, z, z, z, z, z, z, z, z, z, np.inf, np.inf, np.inf, np.inf, np.inf, np.inf
     half = 0.5 * res
     dx = rx / length
     dy = ry / length
@@ -695,15 +694,53 @@ def line_of_sight_free(ox, oy, oz, tx, ty, tz, res, inv_res, k0, k1, k2, R0, R1,
     ex = np.int64(np.floor(tx * inv_res)) - k0
     ey = np.int64(np.floor(ty * inv_res)) - k1
     ez = np.int64(np.floor(tz * inv_res)) - k2
-    stx = 1 if dx > 0 else (-1 if dx < 0 else 0)
-    sty = 1 if dy > 0 else (-1 if dy < 0 else 0)
-    stz = 1 if dz > 0 else (-1 if dz < 0 else 0)
+    stx = np.int64(1) if dx > 0 else (np.int64(-1) if dx < 0 else z)
+    sty = np.int64(1) if dy > 0 else (np.int64(-1) if dy < 0 else z)
+    stz = np.int64(1) if dz > 0 else (np.int64(-1) if dz < 0 else z)
     tmx = ((kx + k0 + 0.5) * res + stx * half - ox) / dx if stx != 0 else np.inf
     tmy = ((ky + k1 + 0.5) * res + sty * half - oy) / dy if sty != 0 else np.inf
     tmz = ((kz + k2 + 0.5) * res + stz * half - oz) / dz if stz != 0 else np.inf
     tdx = res / abs(dx) if stx != 0 else np.inf
     tdy = res / abs(dy) if sty != 0 else np.inf
     tdz = res / abs(dz) if stz != 0 else np.inf
+    return length, kx, ky, kz, ex, ey, ez, stx, sty, stz, tmx, tmy, tmz, tdx, tdy, tdz
+
+
+@njit(cache=True, inline="always")
+def _dda_step(kx, ky, kz, stx, sty, stz, tmx, tmy, tmz, tdx, tdy, tdz, length):
+    """One DDA step across the nearest voxel boundary; returns (past the end, kx, ky, kz, tmx, tmy, tmz).
+
+    "Past the end" means the boundary lies beyond ``length``: numerically the end voxel is next.
+    """
+    if tmx < tmy:
+        if tmx < tmz:
+            if tmx > length:
+                return True, kx, ky, kz, tmx, tmy, tmz
+            return False, kx + stx, ky, kz, tmx + tdx, tmy, tmz
+    elif tmy < tmz:
+        if tmy > length:
+            return True, kx, ky, kz, tmx, tmy, tmz
+        return False, kx, ky + sty, kz, tmx, tmy + tdy, tmz
+    if tmz > length:
+        return True, kx, ky, kz, tmx, tmy, tmz
+    return False, kx, ky, kz + stz, tmx, tmy, tmz + tdz
+
+
+@njit(cache=True, inline="always")
+def line_of_sight_free(ox, oy, oz, tx, ty, tz, res, inv_res, k0, k1, k2, R0, R1, R2, nbx, nby, hmask, tkeys, tvals,
+                       blocks) -> bool:
+    """True when the voxel walk (3D DDA) from (ox, oy, oz) to (tx, ty, tz) passes free voxels only.
+
+    The end voxel is excluded; unknown, occupied and outside-the-domain voxels block. Scalars
+    only, and inlined: a helper taking the map's arrays as a real call costs a refcount round
+    trip per array, which dominated the gain loops (``view_gains`` and the viewpoint layer's
+    branch and bound both call this). ``k0..k2`` = kmin, ``R0..R2`` = kmax - kmin, ``nbx, nby``
+    the block grid, ``hmask`` the hash table's mask.
+    """
+    length, kx, ky, kz, ex, ey, ez, stx, sty, stz, tmx, tmy, tmz, tdx, tdy, tdz = _dda_start(
+        ox, oy, oz, tx, ty, tz, res, inv_res, k0, k1, k2)
+    if length <= 0.0:
+        return False
     cached = np.int64(-2)
     blk = np.int64(-1)
     while True:
@@ -733,28 +770,9 @@ def line_of_sight_free(ox, oy, oz, tx, ty, tz, res, inv_res, k0, k1, k2, R0, R1,
         v = blocks[blk, (kx & 7) + 8 * (ky & 7) + 64 * (kz & 7)]
         if v == UNKNOWN or v > 0:
             return False
-        if tmx < tmy:
-            if tmx < tmz:
-                if tmx > length:
-                    return True  # numerically past the end: the end voxel is next
-                kx += stx
-                tmx += tdx
-            else:
-                if tmz > length:
-                    return True
-                kz += stz
-                tmz += tdz
-        else:
-            if tmy < tmz:
-                if tmy > length:
-                    return True
-                ky += sty
-                tmy += tdy
-            else:
-                if tmz > length:
-                    return True
-                kz += stz
-                tmz += tdz
+        past, kx, ky, kz, tmx, tmy, tmz = _dda_step(kx, ky, kz, stx, sty, stz, tmx, tmy, tmz, tdx, tdy, tdz, length)
+        if past:
+            return True  # numerically past the end: the end voxel is next
 
 
 @njit(cache=True)
@@ -832,31 +850,10 @@ def line_of_sight_bits(ox, oy, oz, tx, ty, tz, res, inv_res, k0, k1, k2, R0, R1,
     ``line_of_sight_free`` (the same float expressions); only the lookup of a
     voxel's state differs (one bit instead of a block hash and a block read).
     """
-    rx = tx - ox
-    ry = ty - oy
-    rz = tz - oz
-    length = np.sqrt(rx * rx + ry * ry + rz * rz)
+    length, kx, ky, kz, ex, ey, ez, stx, sty, stz, tmx, tmy, tmz, tdx, tdy, tdz = _dda_start(
+        ox, oy, oz, tx, ty, tz, res, inv_res, k0, k1, k2)
     if length <= 0.0:
         return False
-    half = 0.5 * res
-    dx = rx / length
-    dy = ry / length
-    dz = rz / length
-    kx = np.int64(np.floor(ox * inv_res)) - k0
-    ky = np.int64(np.floor(oy * inv_res)) - k1
-    kz = np.int64(np.floor(oz * inv_res)) - k2
-    ex = np.int64(np.floor(tx * inv_res)) - k0
-    ey = np.int64(np.floor(ty * inv_res)) - k1
-    ez = np.int64(np.floor(tz * inv_res)) - k2
-    stx = 1 if dx > 0 else (-1 if dx < 0 else 0)
-    sty = 1 if dy > 0 else (-1 if dy < 0 else 0)
-    stz = 1 if dz > 0 else (-1 if dz < 0 else 0)
-    tmx = ((kx + k0 + 0.5) * res + stx * half - ox) / dx if stx != 0 else np.inf
-    tmy = ((ky + k1 + 0.5) * res + sty * half - oy) / dy if sty != 0 else np.inf
-    tmz = ((kz + k2 + 0.5) * res + stz * half - oz) / dz if stz != 0 else np.inf
-    tdx = res / abs(dx) if stx != 0 else np.inf
-    tdy = res / abs(dy) if sty != 0 else np.inf
-    tdz = res / abs(dz) if stz != 0 else np.inf
     nx = R0 + 1
     nxy = nx * (R1 + 1)
     while True:
@@ -867,28 +864,9 @@ def line_of_sight_bits(ox, oy, oz, tx, ty, tz, res, inv_res, k0, k1, k2, R0, R1,
         lin = kx + nx * ky + nxy * kz
         if not (bits[lin >> 3] >> (lin & 7)) & 1:
             return False
-        if tmx < tmy:
-            if tmx < tmz:
-                if tmx > length:
-                    return True  # numerically past the end: the end voxel is next
-                kx += stx
-                tmx += tdx
-            else:
-                if tmz > length:
-                    return True
-                kz += stz
-                tmz += tdz
-        else:
-            if tmy < tmz:
-                if tmy > length:
-                    return True
-                ky += sty
-                tmy += tdy
-            else:
-                if tmz > length:
-                    return True
-                kz += stz
-                tmz += tdz
+        past, kx, ky, kz, tmx, tmy, tmz = _dda_step(kx, ky, kz, stx, sty, stz, tmx, tmy, tmz, tdx, tdy, tdz, length)
+        if past:
+            return True  # numerically past the end: the end voxel is next
 
 
 @njit(cache=True, inline="always")
