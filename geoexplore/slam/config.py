@@ -178,6 +178,16 @@ class MappingConfig:
     ba_every : int
         Run local BA on every n-th keyframe (1: every keyframe, as ORB-SLAM when it is not interrupted;
         2 measured the same ATE on the room orbit at 22 % less CPU, docs/slam.md).
+    ba_lag_frames : int
+        Let tracking go on while local BA runs, as ORB-SLAM's local-mapping thread does: a BA
+        submitted at a keyframe is applied before the frame ``ba_lag_frames`` later is tracked
+        (or earlier, at a forced keyframe, a loop, a merge, a save or the end), and until then
+        tracking inserts no keyframe but a forced one (ORB-SLAM's "local mapping busy"). The
+        point is fixed by frame count, not the clock, so a run stays reproducible;
+        ``SlamConfig.ba_worker`` runs the BA on the other core meanwhile. 0 applies each BA at
+        once. 3 by measurement (docs/slam.md): maze 27 FPS instead of 23 at ATE 1.3 cm (1.2 with
+        0), and testworld still tracks every frame; 2 and 4 lost 24 and 8 testworld frames, and 6
+        lets too few keyframes through (maze ATE 2.4 cm).
     """
 
     covisibility_min_shared: int = 15
@@ -196,6 +206,7 @@ class MappingConfig:
     ba_iterations: int = 5
     kf_cull_redundancy: float = 0.9
     ba_every: int = 2
+    ba_lag_frames: int = 3
 
 
 @dataclass(frozen=True)
@@ -213,6 +224,9 @@ class SlamConfig:
     localization_only : bool
         Track against a loaded, frozen map (:meth:`Slam.load_map`): relocalise, then track, but never
         initialise, insert keyframes or create points (ORB-SLAM's localisation mode).
+    ba_worker : bool
+        Solve local BA in a worker process (:mod:`geoexplore.slam.ba_worker`), beside tracking when
+        ``mapping.ba_lag_frames`` > 0. Where it runs does not change the result, only the time it takes.
     """
 
     orb: OrbConfig = field(default_factory=OrbConfig)
@@ -223,3 +237,4 @@ class SlamConfig:
     local_ba: bool = True
     loop_closing: bool = True
     localization_only: bool = False
+    ba_worker: bool = True

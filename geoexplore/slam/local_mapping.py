@@ -1,9 +1,14 @@
-"""Local mapping (ORB-SLAM ``LocalMapping``), run synchronously when a keyframe is inserted.
+"""Local mapping (ORB-SLAM ``LocalMapping``), run when a keyframe is inserted.
 
 Steps per keyframe: process it into the covisibility graph, cull recent map points,
 triangulate new points against the best covisible keyframes, fuse duplicates in the
 neighbours, local bundle adjustment in GTSAM (:func:`backend.local_bundle_adjust`), then
 cull redundant keyframes.
+
+With ``MappingConfig.ba_lag_frames`` the BA runs beside tracking (in the worker process of
+:mod:`geoexplore.slam.ba_worker`) and its result is applied that many frames later, as
+ORB-SLAM's local-mapping thread lets tracking go on against the map it is optimising.
+Everything else stays synchronous.
 """
 
 import logging
@@ -12,6 +17,7 @@ import time
 import numpy as np
 
 from geoexplore.slam import backend
+from geoexplore.slam.ba_worker import BAProblem, BundleAdjustRunner
 from geoexplore.slam.config import MappingConfig
 from geoexplore.slam.initializer import triangulate
 from geoexplore.slam.map import Keyframe, Map
@@ -42,16 +48,22 @@ class LocalMapper:
         Undistorted camera matrix.
     config : MappingConfig
     local_ba : bool
+    runner : BundleAdjustRunner, optional
+        Where BA problems are solved (default: inline, in this process).
     """
 
-    def __init__(self, map_: Map, K: np.ndarray, config: MappingConfig | None = None, local_ba: bool = True):
+    def __init__(self, map_: Map, K: np.ndarray, config: MappingConfig | None = None, local_ba: bool = True,
+                 runner: BundleAdjustRunner | None = None):
         self.map = map_
+        self.runner = runner if runner is not None else BundleAdjustRunner(worker=False)
+        self._pending = None  # (future, point ids, local keyframe ids) of a deferred BA
         self.K = np.asarray(K, np.float64)
         self.cfg = config if config is not None else MappingConfig()
         self.local_ba = local_ba
         self.recent: list[int] = []
         self.touched: set[int] = set()  # points whose observations changed: statistics updated once per keyframe
-        self.last_ba_ms = 0.0
+        self.last_ba_ms = 0.0  # this keyframe's BA time in the tracking process (build, wait, apply)
+        self.last_ba_worker_ms = 0.0  # the optimisation time of the BA applied last, where it ran
         self.n_keyframes_seen = 0
         from geoexplore.slam import _kernels
 
@@ -265,7 +277,79 @@ class LocalMapper:
 
     # --- 5. local BA -------------------------------------------------------------------------
     def bundle_adjust(self, kf: Keyframe):
-        """Local BA over the keyframe and its covisible window, the gauge fixed by the oldest ones."""
+        """Local BA over the keyframe and its covisible window, the gauge fixed by the oldest ones.
+
+        Applied at once, or (``ba_lag_frames`` > 0) submitted to the runner and applied by a
+        later :meth:`tick` or :meth:`sync`. Returns the applied
+        :class:`~geoexplore.slam.ba_worker.BASolution`, or None when there was nothing to
+        optimise or the result is deferred.
+        """
+        t0 = time.perf_counter()
+        built = self._ba_problem(kf)
+        if built is None:
+            return None
+        problem, point_ids, local_ids = built
+        fut = self.runner.submit(problem)
+        self.last_ba_ms += 1e3 * (time.perf_counter() - t0)
+        self._pending = (fut, point_ids, local_ids, kf.id)
+        self._pending_age = 0
+        return None if self.cfg.ba_lag_frames > 0 else self.sync()
+
+    @property
+    def busy(self) -> bool:
+        """A deferred BA has not landed yet (tracking then inserts no keyframe but a forced one)."""
+        return self._pending is not None
+
+    def tick(self) -> None:
+        """One more frame tracked: apply the BA in flight once it is ``ba_lag_frames`` frames old."""
+        if self._pending is not None:
+            self._pending_age += 1
+            if self._pending_age >= self.cfg.ba_lag_frames:
+                self.sync()
+
+    def sync(self):
+        """Apply the BA in flight, if any (waits for the worker); returns its solution or None.
+
+        Call it wherever the map must be final: before a loop correction, a merge, a save, or
+        at the end of a run.
+        """
+        if self._pending is None:
+            return None
+        t0 = time.perf_counter()
+        fut, point_ids, local_ids, kf_id = self._pending
+        self._pending = None
+        sol = self.runner.result(fut)
+        self.last_ba_worker_ms = sol.time_ms
+        if sol.ok:
+            self._apply_ba(sol, point_ids, local_ids)
+            for k in sorted(self.map.keyframes):
+                if k > kf_id:  # inserted while the BA ran: tracked against the map before it
+                    self._repose(self.map.keyframes[k])
+        else:
+            log.debug("local BA failed: %s", sol.reason)
+        self.last_ba_ms += 1e3 * (time.perf_counter() - t0)
+        return sol
+
+    def _repose(self, kf: Keyframe) -> None:
+        """Re-optimise a keyframe tracked before the BA that just landed against the moved points.
+
+        Without it the keyframe keeps a pose from the map as it was, and the points it triangulates
+        against its BA-moved neighbours come out wrong: with the BA applied 4 frames late, maze's
+        ATE went from 1.2 to 88 cm.
+        """
+        m = self.map
+        idx = np.flatnonzero(kf.point_ids >= 0)
+        idx = idx[np.fromiter((p in m.points for p in kf.point_ids[idx].tolist()), bool, len(idx))]
+        if len(idx) < 15:
+            return
+        xyz = np.array([m.points[p].xyz for p in kf.point_ids[idx].tolist()], np.float64)
+        res = backend.optimize_pose(kf.T_cam_world, xyz, kf.features.uv_un[idx], kf.features.levels[idx], self.K,
+                                    scale_factor=m.scale_factor)
+        if res.ok:
+            kf.T_cam_world = res.T_cam_world
+
+    def _ba_problem(self, kf: Keyframe):
+        """The BA problem of keyframe ``kf``'s window: (BAProblem, point ids, local keyframe ids) or None."""
         m = self.map
         local = [kf] + m.covisible(kf, self.cfg.ba_window - 1)
         local_ids = {k.id for k in local}
@@ -308,28 +392,28 @@ class LocalMapper:
             f = m.keyframes[k].features
             obs[sel, 2:4] = f.uv_un[obs_kp[sel]]
             obs[sel, 4] = f.levels[obs_kp[sel]]
-        poses = {k: m.keyframes[k].T_cam_world for k in all_ids}
-        xyz = {p: m.points[p].xyz for p in point_ids}
-        t0 = time.perf_counter()
-        res = backend.local_bundle_adjust(poses, set(fixed_ids), xyz, obs, self.K,
-                                          iterations=0, first_pass_iterations=self.cfg.ba_iterations)
-        self.last_ba_ms = 1e3 * (time.perf_counter() - t0)
-        if not res.ok:
-            log.debug("local BA failed: %s", res.reason)
-            return res
-        for k, T in res.kf_poses.items():
+        kf_ids = np.array(sorted(all_ids), np.int64)
+        problem = BAProblem(kf_ids, np.array([m.keyframes[k].T_cam_world for k in kf_ids.tolist()], np.float64),
+                            tuple(fixed_ids), np.asarray(plist, np.int64),
+                            np.array([m.points[p].xyz for p in plist], np.float64).reshape(-1, 3), obs, self.K,
+                            int(self.cfg.ba_iterations))
+        return problem, point_ids, local_ids
+
+    def _apply_ba(self, sol, point_ids: set, local_ids: set) -> None:
+        """Write a BA solution into the map; keyframes and points culled or fused meanwhile are skipped."""
+        m = self.map
+        for k, T in zip(sol.kf_ids.tolist(), sol.poses):
             if k in local_ids and k in m.keyframes:
-                m.keyframes[k].T_cam_world = np.asarray(T, np.float64)
-        for p, X in res.point_xyz.items():
+                m.keyframes[k].T_cam_world = np.array(T, np.float64)
+        for p, X in zip(sol.pt_ids.tolist(), sol.xyz):
             if p in m.points:
-                m.points[p].xyz = np.asarray(X, np.float64).reshape(3)
-        for kid, p in res.outlier_observations:
+                m.points[p].xyz = np.array(X, np.float64)
+        for kid, p in sol.outliers.tolist():
             mp = m.points.get(p)
             kf_o = m.keyframes.get(kid)
-            if mp is not None and kf_o is not None:
+            if mp is not None and kf_o is not None and kid in mp.observations:
                 m.erase_observation(mp, kf_o)
         m.update_points_geometry(point_ids)
-        return res
 
     # --- 6. cull keyframes -------------------------------------------------------------------
     def cull_keyframes(self, kf: Keyframe) -> int:
@@ -381,7 +465,9 @@ class LocalMapper:
     def run(self, kf: Keyframe) -> dict:
         """All local-mapping steps for a new keyframe; returns counts and the BA time (ms)."""
         self.last_ba_ms = 0.0
+        self.last_ba_worker_ms = 0.0
         self.touched = set()
+        self.sync()  # a forced keyframe (max_frames_between_kf) can arrive before the BA in flight landed
         self.process_keyframe(kf)
         culled = self.cull_points(kf)
         created = self.create_points(kf)

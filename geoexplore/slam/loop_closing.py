@@ -208,6 +208,9 @@ class LoopCloser:
         self.loop_edges: set[tuple[int, int]] = set()
         self.loops = 0
         self._last_loop_kf = -(10**9)
+        # called before a loop is corrected: the system applies a deferred local BA there, so the
+        # correction starts from the map as local mapping left it
+        self.settle_map: Callable[[], None] | None = None
 
     # --- database upkeep -----------------------------------------------------------------------
     def _sync(self) -> None:
@@ -267,6 +270,8 @@ class LoopCloser:
             if found is None:
                 return LoopResult(False, kf.id, reason="no candidate passed the Sim(3) checks", timings_ms=timings)
             loop_kf, S_cl, matches = found
+            if self.settle_map is not None:
+                self.settle_map()
             try:
                 timings.update(self.correct_loop(kf, loop_kf, S_cl, matches))
             except (ValueError, RuntimeError, KeyError, np.linalg.LinAlgError) as exc:

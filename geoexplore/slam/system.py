@@ -18,6 +18,7 @@ import numpy as np
 from geoexplore.errors import SlamError
 from geoexplore.geometry.trajectory import Trajectory
 from geoexplore.slam import backend, pose_kernels
+from geoexplore.slam.ba_worker import BundleAdjustRunner
 from geoexplore.slam.config import SlamConfig
 from geoexplore.slam.initializer import reconstruct_two_view
 from geoexplore.slam.local_mapping import LocalMapper
@@ -114,6 +115,9 @@ class Slam:
         self.loops = 0
         self.merges = 0
         self._map_db = None  # keyframe database of a loaded map, for relocalisation without a loop closer
+        self._ba_runner = BundleAdjustRunner(worker=config.ba_worker and config.local_ba
+                                             and config.mapping.ba_lag_frames > 0)
+        self._ba_runner.start()  # boots while the map initialises
         self._start_map()
         self.atlas = self._make_atlas() if config.loop_closing and not config.localization_only else None
         if map is not None:
@@ -126,7 +130,7 @@ class Slam:
         self.maps.append(m)
         self.map = m
         self.map_id = len(self.maps) - 1
-        self.mapper = LocalMapper(m, self.K, cfg.mapping, cfg.local_ba)
+        self.mapper = self._make_mapper(m)
         self.loop_closer = self._make_loop_closer(m) if cfg.loop_closing else None
         self.state = "not_initialized"
         self._init_ref: Frame | None = None
@@ -149,7 +153,7 @@ class Slam:
             raise SlamError("map has no keyframes; there is nothing to localise against")
         self.maps[-1] = m
         self.map = m
-        self.mapper = LocalMapper(m, self.K, self.config.mapping, self.config.local_ba)
+        self.mapper = self._make_mapper(m)
         self.loop_closer = self._make_loop_closer(m) if self.config.loop_closing else None
         try:
             from geoexplore.slam.bow import Vocabulary
@@ -196,15 +200,30 @@ class Slam:
     def save_map(self, path, metadata: dict | None = None):
         """Write the current map to ``path`` (``.npz``, format in docs/slam_backend.md), atomically.
 
+        A local BA still in flight is applied first (:meth:`sync`).
+
         Returns
         -------
         pathlib.Path
         """
         from geoexplore.slam.map_io import save_map
 
+        self.sync()
         meta = {"width": int(self.camera.width), "height": int(self.camera.height)}
         meta.update(metadata or {})
         return save_map(path, self.map, self.K, metadata=meta)
+
+    def _make_mapper(self, m: Map) -> LocalMapper:
+        return LocalMapper(m, self.K, self.config.mapping, self.config.local_ba, runner=self._ba_runner)
+
+    def sync(self) -> None:
+        """Apply the local BA still in flight (``MappingConfig.ba_lag_frames``) to the active map.
+
+        :func:`run_sequence` calls it after the last frame; call it before reading the final map
+        of a run driven by :meth:`track`. The accessors do not call it, so reading the map mid-run
+        leaves the run as it would have been.
+        """
+        self.mapper.sync()
 
     def _make_loop_closer(self, m):
         """The back end's loop closer (BoW place recognition, Sim(3), pose graph) for map ``m``, or None."""
@@ -216,7 +235,9 @@ class Slam:
             return None
         if getattr(self, "_vocabulary", None) is None:
             self._vocabulary = Vocabulary.load()
-        return LoopCloser(m, self.K, vocabulary=self._vocabulary, parent_of=lambda k: self._kf_parent.get(k))
+        lc = LoopCloser(m, self.K, vocabulary=self._vocabulary, parent_of=lambda k: self._kf_parent.get(k))
+        lc.settle_map = self.sync  # a loop is verified and corrected on the map with its last BA applied
+        return lc
 
     def _make_atlas(self):
         """ORB-SLAM3's Atlas for the retired maps (needs the BoW vocabulary), or None."""
@@ -241,6 +262,7 @@ class Slam:
             cand = self.atlas.detect(kf, self.map)
             if not cand:
                 return False
+            self.sync()
             other = self.atlas.maps[cand.map_index]
             other_id = next(i for i, m in enumerate(self.maps) if m is other)
             res = self.atlas.merge(self.map, cand)
@@ -259,7 +281,7 @@ class Slam:
                                                 np.int64)
                 self._ref_kf = res.map.keyframes.get(res.kf_ids.get(self._ref_kf.id, -1)) if self._ref_kf else None
                 self.map, self.map_id = res.map, tgt
-                self.mapper = LocalMapper(res.map, self.K, self.config.mapping, self.config.local_ba)
+                self.mapper = self._make_mapper(res.map)
                 self.loop_closer = self._make_loop_closer(res.map)
                 if self.loop_closer is not None:
                     self.loop_closer.database = database_for_map(res.map, self._vocabulary)
@@ -377,6 +399,8 @@ class Slam:
         with timer("extraction"):
             feats = features if features is not None else self.extractor(img)
         frame = Frame(timestamp, feats)
+        with timer("local_ba"):  # a deferred BA lands before this frame is tracked once it is old enough
+            self.mapper.tick()
         cfg = self.config.tracking
         state = "lost"
         res = None
@@ -425,7 +449,7 @@ class Slam:
         self._lost_since = None
         frames_since = self._frame_index - self._last_kf_index
         if not self.config.localization_only and need_new_keyframe(frame, self._ref_kf, self.map, n_inl,
-                                                                   frames_since, cfg):
+                                                                   frames_since, cfg, self.mapper.busy):
             t_kf = time.perf_counter()
             kf = self._insert_keyframe(frame)
             dt = 1e3 * (time.perf_counter() - t_kf)
@@ -469,6 +493,7 @@ class Slam:
         if self._frame_index - self._lost_since > self.config.tracking.max_frames_between_kf * 3:
             log.info("frame %d: relocalisation failed for %d frames; starting a new map", self._frame_index,
                      self._frame_index - self._lost_since)
+            self.sync()  # the retired map keeps its last BA
             if self.atlas is not None and self.map.keyframes:
                 self.atlas.add(self.map, self.loop_closer.database if self.loop_closer is not None else None)
             self._start_map()
@@ -817,6 +842,7 @@ def run_sequence(sequence, config: SlamConfig | None = None, downscale: float = 
                 slam._charge_wait(wait_ms)
             if progress is not None:
                 progress(i + 1, n)
+        slam.sync()
     finally:
         source.close()
     if n - unreadable < 2:

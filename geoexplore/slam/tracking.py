@@ -334,20 +334,21 @@ def track_local_map(frame: Frame, map_: Map, K, bounds: ImageBounds, cfg: Tracki
 
 
 def need_new_keyframe(frame: Frame, ref: Keyframe, map_: Map, n_inliers: int, frames_since_kf: int,
-                      cfg: TrackingConfig) -> bool:
+                      cfg: TrackingConfig, mapping_busy: bool = False) -> bool:
     """ORB-SLAM's monocular keyframe decision (``NeedNewKeyFrame``).
 
     A keyframe when the frame tracks fewer than ``kf_ratio`` of the reference keyframe's
     points (seen by >= 2 or 3 keyframes) while still tracking more than ``min_inliers_kf``;
     ``max_frames_between_kf`` forces one, ``min_frames_between_kf`` limits the rate
-    (ORB-SLAM: local mapping idle, which here it always is between frames).
+    unless ``mapping_busy`` (ORB-SLAM: local mapping is not idle; here, a deferred local BA has
+    not landed yet).
     """
     if ref is None:
         return False
     n_min_obs = 3 if len(map_.keyframes) > 2 else 2
     n_ref = ref.n_tracked(map_, n_min_obs)
     c1a = frames_since_kf >= cfg.max_frames_between_kf
-    c1b = frames_since_kf >= cfg.min_frames_between_kf
+    c1b = frames_since_kf >= cfg.min_frames_between_kf and not mapping_busy
     c2 = (n_inliers < cfg.kf_ratio * n_ref) and n_inliers > cfg.min_inliers_kf
     return bool((c1a or c1b) and c2)
 

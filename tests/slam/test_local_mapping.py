@@ -138,5 +138,5 @@ def test_local_ba_leaves_out_low_parallax_points():
     mapper = LocalMapper(m, scene.camera.K, MappingConfig(ba_min_parallax_deg=90.0))
     assert mapper.bundle_adjust(kfs[-2]) is None  # no point spans 90 degrees: nothing to adjust
     assert all(np.array_equal(m.points[p].xyz, X) for p, X in before.items())
-    mapper = LocalMapper(m, scene.camera.K, MappingConfig(ba_min_parallax_deg=0.0))
+    mapper = LocalMapper(m, scene.camera.K, MappingConfig(ba_min_parallax_deg=0.0, ba_lag_frames=0))
     assert mapper.bundle_adjust(kfs[-2]).ok

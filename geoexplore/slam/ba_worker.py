@@ -1,0 +1,187 @@
+"""Local bundle adjustment beside tracking, in a worker process (ORB-SLAM's local-mapping thread).
+
+GTSAM holds the GIL, so a thread would not run BA beside tracking; a process does. A BA
+problem is a pure function of its arrays, so where it runs changes nothing: a result from
+the worker equals, bit for bit, the inline result of the same problem. When the result
+is *applied* is what shapes the run, and :class:`~geoexplore.slam.local_mapping.LocalMapper`
+fixes that point by frame count (``MappingConfig.ba_lag_frames``), never by the clock, so a
+seeded run is reproducible with or without the worker.
+
+The worker process is shared by every :class:`BundleAdjustRunner` of the interpreter (tests
+and the exploration loop build many ``Slam`` objects; one spawn serves them all). It is
+started at the first deferred BA and stopped at exit.
+"""
+
+import atexit
+import logging
+from concurrent.futures import Future, ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
+from dataclasses import dataclass
+
+import numpy as np
+
+from geoexplore.slam import backend
+
+log = logging.getLogger(__name__)
+
+_POOL: dict = {}  # "pool": the shared executor, "failed": True once a start failed
+
+
+@dataclass(frozen=True)
+class BAProblem:
+    """One local BA, as arrays (cheap to send to the worker).
+
+    Attributes
+    ----------
+    kf_ids : (k,) int64
+    poses : (k, 4, 4) float64
+        ``T_cam_world`` of each keyframe in ``kf_ids`` (local and fixed ones).
+    fixed_ids : tuple of int
+        Keyframes held constant (the gauge).
+    pt_ids : (n,) int64
+    xyz : (n, 3) float64
+        World positions of the local points, metres in the SLAM frame.
+    observations : (m, 5) float64
+        Rows ``(kf_id, pt_id, u, v, level)``, undistorted pixels.
+    K : (3, 3) float64
+    iterations : int
+        Levenberg-Marquardt iterations of the robust first pass.
+    """
+
+    kf_ids: np.ndarray
+    poses: np.ndarray
+    fixed_ids: tuple
+    pt_ids: np.ndarray
+    xyz: np.ndarray
+    observations: np.ndarray
+    K: np.ndarray
+    iterations: int
+
+
+@dataclass(frozen=True)
+class BASolution:
+    """The optimised problem, as arrays.
+
+    Attributes
+    ----------
+    ok : bool
+    reason : str
+    kf_ids : (k,) int64
+    poses : (k, 4, 4) float64
+        Optimised ``T_cam_world`` (fixed keyframes unchanged).
+    pt_ids : (n,) int64
+    xyz : (n, 3) float64
+    outliers : (o, 2) int64
+        ``(kf_id, pt_id)`` observations to erase (chi-square above 5.991 after BA).
+    time_ms : float
+        Time the optimisation took where it ran.
+    """
+
+    ok: bool
+    reason: str
+    kf_ids: np.ndarray
+    poses: np.ndarray
+    pt_ids: np.ndarray
+    xyz: np.ndarray
+    outliers: np.ndarray
+    time_ms: float
+
+
+def solve(problem: BAProblem) -> BASolution:
+    """Run :func:`backend.local_bundle_adjust` on ``problem`` (in whichever process calls it)."""
+    poses = {int(k): T for k, T in zip(problem.kf_ids.tolist(), problem.poses)}
+    xyz = {int(p): X for p, X in zip(problem.pt_ids.tolist(), problem.xyz)}
+    res = backend.local_bundle_adjust(poses, set(problem.fixed_ids), xyz, problem.observations, problem.K,
+                                      iterations=0, first_pass_iterations=problem.iterations)
+    kf_ids = np.fromiter(res.kf_poses, np.int64, len(res.kf_poses))
+    pt_ids = np.fromiter(res.point_xyz, np.int64, len(res.point_xyz))
+    out = np.array(sorted(res.outlier_observations), np.int64).reshape(-1, 2)
+    return BASolution(bool(res.ok), res.reason, kf_ids,
+                      np.array([res.kf_poses[k] for k in kf_ids.tolist()], np.float64).reshape(-1, 4, 4),
+                      pt_ids, np.array([np.ravel(res.point_xyz[p]) for p in pt_ids.tolist()],
+                                       np.float64).reshape(-1, 3),
+                      out, float(res.time_ms))
+
+
+def _init_worker() -> None:
+    backend._gtsam()  # import GTSAM once, at start-up, not inside the first BA
+
+
+def _shared_pool():
+    """The interpreter's BA worker, started on first use; None where processes cannot start."""
+    if _POOL.get("failed"):
+        return None
+    pool = _POOL.get("pool")
+    if pool is None:
+        try:
+            import multiprocessing as mp
+
+            # spawn, not fork: the parent holds OpenCV and GTSAM thread pools that fork would copy mid-state
+            pool = ProcessPoolExecutor(max_workers=1, mp_context=mp.get_context("spawn"), initializer=_init_worker)
+        except (OSError, PermissionError, NotImplementedError) as exc:
+            log.warning("local BA worker unavailable (%s); bundle adjustment runs in the tracking process", exc)
+            _POOL["failed"] = True
+            return None
+        _POOL["pool"] = pool
+        atexit.register(_shutdown_pool)
+    return pool
+
+
+def _shutdown_pool() -> None:
+    _POOL.pop("warm", None)
+    pool = _POOL.pop("pool", None)
+    if pool is not None:
+        pool.shutdown(wait=False, cancel_futures=True)
+
+
+class BundleAdjustRunner:
+    """Run BA problems in the shared worker process, or inline.
+
+    Parameters
+    ----------
+    worker : bool
+        False solves every problem in the caller, at :meth:`submit`.
+
+    Both ways give the same :class:`BASolution` for the same problem; if the worker dies
+    or cannot start, the runner falls back to inline solving with a warning.
+    """
+
+    def __init__(self, worker: bool = True):
+        self.worker = bool(worker)
+
+    def start(self) -> None:
+        """Boot the worker now (spawn and GTSAM import take ~1 s), so the first BA does not wait for it."""
+        pool = _shared_pool() if self.worker else None
+        if pool is not None and "warm" not in _POOL:
+            try:
+                _POOL["warm"] = pool.submit(_init_worker)
+            except (BrokenProcessPool, RuntimeError) as exc:
+                self._worker_failed(exc)
+
+    def submit(self, problem: BAProblem) -> Future:
+        """Start solving ``problem``; the returned future's ``result()`` is its :class:`BASolution`."""
+        pool = _shared_pool() if self.worker else None
+        if pool is not None:
+            try:
+                fut = pool.submit(solve, problem)
+                fut.problem = problem  # kept to solve inline if the worker dies
+                return fut
+            except (BrokenProcessPool, RuntimeError) as exc:
+                self._worker_failed(exc)
+        fut = Future()
+        fut.set_result(solve(problem))
+        return fut
+
+    def result(self, fut: Future) -> BASolution:
+        """The solution of a submitted problem (waits for the worker)."""
+        try:
+            return fut.result()
+        except BrokenProcessPool as exc:
+            self._worker_failed(exc)
+            return solve(fut.problem)
+
+    def _worker_failed(self, exc) -> None:
+        log.warning("local BA worker failed (%s); bundle adjustment runs in the tracking process", exc)
+        _shutdown_pool()
+        _POOL["failed"] = True
+        self.worker = False
