@@ -35,6 +35,11 @@ def add_parser(sub):
     p.add_argument("--no-prefetch", action="store_true",
                    help="extract features in the tracking process (default: a worker process reads and extracts "
                         "the next frames on the other core; same result)")
+    p.add_argument("--no-ba-worker", action="store_true",
+                   help="solve local BA in the tracking process (default: a worker process solves it beside "
+                        "tracking on the other core; same result)")
+    p.add_argument("--ba-lag", type=int, default=None, metavar="N",
+                   help="apply each local BA N frames after its keyframe (default 3; 0: at once, tracking waits)")
     p.add_argument("--evaluate", action="store_true",
                    help="ATE after Sim(3) against the sequence's ground truth (+ cloud accuracy with gt_cloud.ply)")
     p.add_argument("--skip-missing", action="store_true", help="drop listed images that are missing on disk")
@@ -105,7 +110,7 @@ def run(args) -> int:
     from geoexplore.io.ply import write_ply
     from geoexplore.io.sequences import open_sequence
     from geoexplore.io.trajectory_files import write_tum
-    from geoexplore.slam.config import OrbConfig, SlamConfig
+    from geoexplore.slam.config import MappingConfig, OrbConfig, SlamConfig
     from geoexplore.slam.system import run_sequence
 
     log = logging.getLogger("geoexplore.cli.slam")
@@ -124,8 +129,14 @@ def run(args) -> int:
         log.warning("%s: skipped %d listed but missing images", args.sequence, len(seq.missing_images()))
     if args.localize and not args.load_map:
         raise SlamError("--localize needs --load-map FILE.npz (a map to localise against)")
-    config = SlamConfig(orb=OrbConfig(n_features=args.features, method=args.extractor), seed=args.seed,
-                        local_ba=not args.no_local_ba, localization_only=args.localize)
+    mapping = MappingConfig()
+    if args.ba_lag is not None:
+        if args.ba_lag < 0:
+            raise SlamError(f"--ba-lag must be >= 0, got {args.ba_lag}")
+        mapping = dataclasses.replace(mapping, ba_lag_frames=args.ba_lag)
+    config = SlamConfig(orb=OrbConfig(n_features=args.features, method=args.extractor), mapping=mapping,
+                        seed=args.seed, local_ba=not args.no_local_ba, localization_only=args.localize,
+                        ba_worker=not args.no_ba_worker)
     bar, progress = _progress_bar()
     try:
         result = run_sequence(seq, config, downscale=args.downscale, max_frames=args.max_frames, progress=progress,

@@ -108,6 +108,26 @@ def test_prefetch_gives_the_inline_result(room_seq, tmp_path):
     assert stats["tracked"] > 30
 
 
+def test_ba_worker_gives_the_inline_result(room_seq, tmp_path):
+    """Local BA solved in the worker process lands at the same frame as inline: same outputs, byte for byte."""
+    outs = []
+    for flag in ([], ["--no-ba-worker"]):
+        out = tmp_path / ("inline" if flag else "worker")
+        assert main(["slam", str(room_seq), "--out", str(out), "--seed", "3", *flag]) == 0
+        outs.append(out)
+    for name in ("trajectory.txt", "keyframes.txt", "map.ply"):
+        assert (outs[0] / name).read_bytes() == (outs[1] / name).read_bytes(), name
+    stats = json.loads((outs[0] / "stats.json").read_text())
+    assert stats["config"]["ba_worker"] is True and stats["config"]["mapping"]["ba_lag_frames"] == 3
+
+
+def test_ba_lag_must_not_be_negative(room_seq, tmp_path, capsys):
+    assert main(["slam", str(room_seq), "--out", str(tmp_path / "o"), "--ba-lag", "-1"]) != 0
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1].endswith("--ba-lag must be >= 0, got -1")
+    assert not (tmp_path / "o").exists()
+
+
 def test_prefetcher_order_and_unreadable_frames(small_seq, tmp_path):
     from geoexplore.errors import InputFormatError
     from geoexplore.geometry import EUROC_CAM0

@@ -140,3 +140,71 @@ def test_local_ba_leaves_out_low_parallax_points():
     assert all(np.array_equal(m.points[p].xyz, X) for p, X in before.items())
     mapper = LocalMapper(m, scene.camera.K, MappingConfig(ba_min_parallax_deg=0.0, ba_lag_frames=0))
     assert mapper.bundle_adjust(kfs[-2]).ok
+
+
+# --- local BA beside tracking (ba_worker, ba_lag_frames) ------------------------------------------
+def _state(m):
+    """Every pose and point position of the map, as bytes (for exact comparisons)."""
+    return ({k: kf.T_cam_world.tobytes() for k, kf in m.keyframes.items()},
+            {p: mp.xyz.tobytes() for p, mp in m.points.items()})
+
+
+@pytest.fixture
+def fresh_ba_pool():
+    """Leave the shared BA worker as this test found it (a test below kills it)."""
+    from geoexplore.slam import ba_worker
+
+    yield ba_worker
+    if ba_worker._POOL.get("failed"):
+        ba_worker._POOL.clear()
+
+
+def test_worker_solution_is_the_inline_one_bit_for_bit(fresh_ba_pool):
+    scene, m, kfs, _ = _slow_sideways_map(n_views=21, step=0.006)
+    problem = LocalMapper(m, scene.camera.K, MappingConfig())._ba_problem(kfs[-2])[0]
+    runner = fresh_ba_pool.BundleAdjustRunner(worker=True)
+    got = runner.result(runner.submit(problem))
+    assert fresh_ba_pool._POOL.get("pool") is not None  # it really ran in the worker process
+    ref = fresh_ba_pool.solve(problem)
+    assert got.ok and ref.ok and got.reason == ref.reason
+    for name in ("kf_ids", "poses", "pt_ids", "xyz", "outliers"):
+        assert np.array_equal(getattr(got, name), getattr(ref, name)), name
+    # the optimisation did move something: the comparison is not between two copies of the input
+    assert not np.array_equal(ref.xyz, problem.xyz)
+
+
+def test_deferred_ba_lands_after_its_lag_with_the_immediate_result(fresh_ba_pool):
+    scene, m_now, kfs_now, _ = _slow_sideways_map(n_views=21, step=0.006)
+    LocalMapper(m_now, scene.camera.K, MappingConfig(ba_lag_frames=0)).bundle_adjust(kfs_now[-2])
+    expected = _state(m_now)
+
+    scene, m, kfs, _ = _slow_sideways_map(n_views=21, step=0.006)
+    before = _state(m)
+    runner = fresh_ba_pool.BundleAdjustRunner(worker=True)
+    mapper = LocalMapper(m, scene.camera.K, MappingConfig(ba_lag_frames=3), runner=runner)
+    assert mapper.bundle_adjust(kfs[-2]) is None
+    assert before != expected
+    for _ in range(2):  # tracked frames while the BA runs: the map is the one tracking started from
+        assert mapper.busy
+        assert _state(m) == before
+        mapper.tick()
+    mapper.tick()
+    assert not mapper.busy
+    assert _state(m) == expected
+    assert mapper.sync() is None  # nothing left in flight
+
+
+def test_a_dead_worker_falls_back_to_the_same_inline_result(fresh_ba_pool, caplog):
+    scene, m, kfs, _ = _slow_sideways_map(n_views=21, step=0.006)
+    problem = LocalMapper(m, scene.camera.K, MappingConfig())._ba_problem(kfs[-2])[0]
+    runner = fresh_ba_pool.BundleAdjustRunner(worker=True)
+    runner.result(runner.submit(problem))  # the worker is up
+    for proc in list(fresh_ba_pool._POOL["pool"]._processes.values()):
+        proc.kill()
+        proc.join()
+    with caplog.at_level("WARNING"):  # the pool notices at submit or in the future: both fall back
+        got = runner.result(runner.submit(problem))
+    assert "runs in the tracking process" in caplog.text
+    assert np.array_equal(got.xyz, fresh_ba_pool.solve(problem).xyz)
+    assert not runner.worker and fresh_ba_pool._POOL.get("failed")
+    assert runner.result(runner.submit(problem)).ok  # and it keeps working, inline
