@@ -1,7 +1,8 @@
 """Benchmark geoexplore's monocular SLAM (and, if available, ORB-SLAM3 side by side).
 
     python benchmarks/bench_slam.py [--seq SEQ_DIR ...] [--runs 3] [--downscale 1.0 0.75 0.5]
-                                    [--extractors orbslam opencv] [--peer-python VENV/bin/python]
+                                    [--extractors orbslam opencv] [--ba worker inline sync]
+                                    [--peer-python VENV/bin/python]
 
 Without ``--seq`` it records the room orbit with ``geoexplore sim record`` into a
 temporary folder. Frames are preloaded into memory for both systems (as the
@@ -11,6 +12,7 @@ Markdown tables (thesis Table 3 style) with the machine.
 """
 
 import argparse
+import itertools
 import subprocess
 import sys
 import tempfile
@@ -34,17 +36,26 @@ def record_room(out: Path, duration=None) -> Path:
     return out
 
 
-def run_geoexplore(seq, images, downscale, extractor, seed):
+BA_MODES = {  # --ba: where local BA runs and when it lands (docs/slam.md, Concurrency)
+    "worker": {"ba_worker": True},  # the default: in a worker process, applied 3 frames later
+    "inline": {"ba_worker": False},  # the same run, solved in the tracking process
+    "sync": {"ba_worker": False, "ba_lag_frames": 0},  # applied at once: the tracker waits (session 3)
+}
+
+
+def run_geoexplore(seq, images, downscale, extractor, seed, ba="worker"):
     import cv2
 
     from geoexplore.eval.ape import ape
-    from geoexplore.slam.config import OrbConfig, SlamConfig
+    from geoexplore.slam.config import MappingConfig, OrbConfig, SlamConfig
     from geoexplore.slam.system import Slam
 
     cam = seq.camera if downscale == 1.0 else seq.camera.scaled(downscale)
     if downscale != 1.0:
         images = [cv2.resize(im, (cam.width, cam.height), interpolation=cv2.INTER_AREA) for im in images]
-    slam = Slam(cam, SlamConfig(orb=OrbConfig(method=extractor), seed=seed))
+    mode = dict(BA_MODES[ba])
+    mapping = MappingConfig(**({"ba_lag_frames": mode.pop("ba_lag_frames")} if "ba_lag_frames" in mode else {}))
+    slam = Slam(cam, SlamConfig(orb=OrbConfig(method=extractor), mapping=mapping, seed=seed, **mode))
     t_init = None
     n_after = 0
     states = []
@@ -58,6 +69,10 @@ def run_geoexplore(seq, images, downscale, extractor, seed):
             t_init += dt
         elif r.state == "ok":
             t_init = 0.0
+    t0 = time.perf_counter()
+    slam.sync()  # the last local BA lands (its wait counts)
+    if t_init is not None:
+        t_init += time.perf_counter() - t0
     fps = n_after / t_init if t_init else float("nan")
     first = states.index("ok") if "ok" in states else len(states)
     after = states[first + 1:]
@@ -98,6 +113,9 @@ def main(argv=None):
     ap.add_argument("--downscale", type=float, nargs="*", default=[1.0])
     ap.add_argument("--extractors", nargs="*", default=["orbslam"])
     ap.add_argument("--max-frames", type=int, default=None)
+    ap.add_argument("--ba", nargs="*", default=["worker"], choices=sorted(BA_MODES),
+                    help="local BA modes to compare: worker (default), inline (same run, tracking process), "
+                         "sync (applied at once)")
     ap.add_argument("--peer-python", default=None, help="python of a venv with pyorbslam3 (see orbslam3_peer)")
     ap.add_argument("--peer-dir", default=str(Path(__file__).resolve().parents[2] / "shared/tools/orbslam3_peer"))
     ap.add_argument("--peer-vocab", default=None)
@@ -112,9 +130,9 @@ def main(argv=None):
         tmp = tempfile.TemporaryDirectory()
         seqs = [record_room(Path(tmp.name) / "room_orbit")]
     print(f"Machine: {machine()} (shared with other jobs while measured: figures are pessimistic)\n")
-    print("| sequence | system | extractor | downscale | FPS (excl. init) | tracked after init | ATE RMSE (Sim3) "
-          "| ATE % of path | keyframes | loops |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+    print("| sequence | system | extractor | local BA | downscale | FPS (excl. init) | tracked after init "
+          "| ATE RMSE (Sim3) | ATE % of path | keyframes | loops |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     splits = []
     first_fps, first_ate = {}, {}
     for sd in seqs:
@@ -126,33 +144,32 @@ def main(argv=None):
 
             seq = Sequence(seq.name, seq.camera, seq.T_body_cam, seq.timestamps[:n], seq.image_paths[:n],
                            seq.groundtruth, seq.groundtruth_frame, seq.rate_hz, root=seq.root)
-        for ex in args.extractors:
-            for ds in args.downscale:
-                rows = [run_geoexplore(seq, images, ds, ex, seed) for seed in range(args.runs)]
-                med = {k: float(np.median([r[k] for r in rows])) for k in ("fps", "tracked", "ate", "path",
-                                                                          "keyframes", "loops")}
-                print(f"| {seq.name} | geoexplore | {ex} | {ds} | {med['fps']:.1f} | {100 * med['tracked']:.1f} % "
-                      f"| {100 * med['ate']:.2f} cm | {100 * med['ate'] / med['path']:.2f} % | {med['keyframes']:.0f} "
-                      f"| {med['loops']:.0f} |", flush=True)
-                splits.append((seq.name, ex, ds, rows[0]["split"]))
-                first_fps.setdefault(seq.name, med["fps"])
-                first_ate.setdefault(seq.name, med["ate"])
+        for ex, ba, ds in itertools.product(args.extractors, args.ba, args.downscale):
+            rows = [run_geoexplore(seq, images, ds, ex, seed, ba) for seed in range(args.runs)]
+            med = {k: float(np.median([r[k] for r in rows])) for k in ("fps", "tracked", "ate", "path",
+                                                                      "keyframes", "loops")}
+            print(f"| {seq.name} | geoexplore | {ex} | {ba} | {ds} | {med['fps']:.1f} | "
+                  f"{100 * med['tracked']:.1f} % | {100 * med['ate']:.2f} cm | {100 * med['ate'] / med['path']:.2f} % "
+                  f"| {med['keyframes']:.0f} | {med['loops']:.0f} |", flush=True)
+            splits.append((seq.name, f"{ex}, {ba}", ds, rows[0]["split"]))
+            first_fps.setdefault(seq.name, med["fps"])
+            first_ate.setdefault(seq.name, med["ate"])
         if args.peer_python and args.peer_vocab and args.peer_settings:
             rows = [run_peer(args.peer_python, args.peer_dir, sd, args.peer_vocab, args.peer_settings,
                              Path(tempfile.mkdtemp()) / "peer") for _ in range(args.runs)]
             med = {k: float(np.median([r[k] for r in rows])) for k in ("fps", "tracked", "ate")}
-            print(f"| {seq.name} | ORB-SLAM3 | - | 1.0 | {med['fps']:.1f} | {100 * med['tracked']:.1f} % "
+            print(f"| {seq.name} | ORB-SLAM3 | - | threads | 1.0 | {med['fps']:.1f} | {100 * med['tracked']:.1f} % "
                   f"| {100 * med['ate']:.2f} cm | | | |")
             ours = [r for r in splits if r[0] == seq.name]
             if ours:
-                print(f"| {seq.name} | ratio geoexplore / ORB-SLAM3 (first row) | | | "
+                print(f"| {seq.name} | ratio geoexplore / ORB-SLAM3 (first row) | | | | "
                       f"{first_fps[seq.name] / med['fps']:.2f} x | | {first_ate[seq.name] / med['ate']:.2f} x | | | |")
         else:
-            print(f"| {seq.name} | ORB-SLAM3 | - | 1.0 | not run (no --peer-python); the peer's README reports "
-                  "87 FPS at 640x360, 99.6 % tracked, 1.4 cm on a 30 m loop | | | | | |")
+            print(f"| {seq.name} | ORB-SLAM3 | - | threads | 1.0 | not run (no --peer-python); the peer's README "
+                  "reports 87 FPS at 640x360, 99.6 % tracked, 1.4 cm on a 30 m loop | | | | | |")
     print("\nPer-stage time per frame after initialisation, ms (first run):\n")
     keys = ["extraction", "matching", "pose_optimization", "local_ba", "mapping", "loop_closing", "total"]
-    print("| sequence | extractor | downscale | " + " | ".join(keys) + " |")
+    print("| sequence | extractor, local BA | downscale | " + " | ".join(keys) + " |")
     print("|---|---|---|" + "---|" * len(keys))
     for name, ex, ds, sp in splits:
         print(f"| {name} | {ex} | {ds} | " + " | ".join(f"{sp.get(k, 0.0):.1f}" for k in keys) + " |")

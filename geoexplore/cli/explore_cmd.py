@@ -2,11 +2,11 @@
 
 import sys
 
-#: Default --max-time per mode, simulated seconds: slam runs the Python ORB SLAM on every frame (about 10-15
-#: frames per wall second on 2 cores), so its default keeps the plain ``geoexplore explore`` to a few minutes.
-#: 130 s: with the slam-mode path margin (0.25 m) the room is 86-87 % covered by then on seeds 0-2, without
-#: contact (75-83 % at 100 s; docs/benchmarks/explore.md).
-DEFAULT_MAX_TIME = {"slam": 130.0, "oracle": 240.0}
+#: Default --max-time per mode, simulated seconds: slam runs the Python ORB SLAM on every frame (about real
+#: time on 2 cores since local BA runs in a worker process), so its default keeps the plain
+#: ``geoexplore explore`` to a few minutes. 160 s: seed 1 of the room had 79.7 % at 130 s and crosses 80 %
+#: at 131 s (91.5 % at 180 s), seeds 0, 2, 3 had 89-91 % at 130 s (docs/benchmarks/explore.md).
+DEFAULT_MAX_TIME = {"slam": 160.0, "oracle": 240.0}
 
 
 def add_parser(sub):

@@ -148,6 +148,9 @@ class BundleAdjustRunner:
 
     def __init__(self, worker: bool = True):
         self.worker = bool(worker)
+        self.solved = 0  # problems whose solution was taken with result()
+        self.solved_in_worker = 0
+        self.solve_ms = 0.0  # their optimisation time, summed, where they ran
 
     def start(self) -> None:
         """Boot the worker now (spawn and GTSAM import take ~1 s), so the first BA does not wait for it."""
@@ -165,6 +168,7 @@ class BundleAdjustRunner:
             try:
                 fut = pool.submit(solve, problem)
                 fut.problem = problem  # kept to solve inline if the worker dies
+                fut.in_worker = True
                 return fut
             except (BrokenProcessPool, RuntimeError) as exc:
                 self._worker_failed(exc)
@@ -174,11 +178,21 @@ class BundleAdjustRunner:
 
     def result(self, fut: Future) -> BASolution:
         """The solution of a submitted problem (waits for the worker)."""
+        in_worker = getattr(fut, "in_worker", False)
         try:
-            return fut.result()
+            sol = fut.result()
         except BrokenProcessPool as exc:
             self._worker_failed(exc)
-            return solve(fut.problem)
+            sol, in_worker = solve(fut.problem), False
+        self.solved += 1
+        self.solved_in_worker += int(in_worker)
+        self.solve_ms += sol.time_ms
+        return sol
+
+    def stats(self) -> dict:
+        """``{"count", "in_worker", "solve_ms_mean"}`` of the solutions taken so far."""
+        return {"count": self.solved, "in_worker": self.solved_in_worker,
+                "solve_ms_mean": self.solve_ms / self.solved if self.solved else None}
 
     def _worker_failed(self, exc) -> None:
         log.warning("local BA worker failed (%s); bundle adjustment runs in the tracking process", exc)

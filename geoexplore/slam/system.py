@@ -2,10 +2,11 @@
 
 Design (docs/slam.md): one tracking thread (``run_sequence`` extracts the next frames' features
 in a worker process, :mod:`geoexplore.slam.prefetch`). Tracking runs on every frame; when it decides on a
-keyframe, local mapping (with a bounded GTSAM local BA) runs synchronously before the
-next frame. Python threads would only interleave under the GIL (pySLAM's local mapping
-falls behind tracking that way), and the synchronous order makes a seeded run
-reproducible bit for bit. The SLAM world frame is the first keyframe's camera frame;
+keyframe, local mapping runs before the next frame, and its bounded GTSAM local BA is solved in
+another worker process (:mod:`geoexplore.slam.ba_worker`) and applied a fixed number of frames
+later. Python threads would only interleave under the GIL (pySLAM's local mapping falls behind
+tracking that way); applying by frame count, not by the clock, makes a seeded run reproducible
+bit for bit. The SLAM world frame is the first keyframe's camera frame;
 the scale is fixed by the initial map's median depth 1.
 """
 
@@ -724,7 +725,11 @@ class Slam:
         return self._init_time_s
 
     def stats(self) -> dict:
-        """Counts for ``stats.json``."""
+        """Counts for ``stats.json``.
+
+        ``local_ba`` holds the number of local BAs applied, how many were solved in the worker
+        process, and their mean optimisation time (ms) where they ran.
+        """
         n = len(self._records)
         tracked = sum(1 for r in self._records if r[1] in ("ok", "relocalized"))
         lost = sum(1 for r in self._records if r[1] == "lost")
@@ -745,6 +750,8 @@ class Slam:
             "init_time_s": self._init_time_s,
             "init_frame": init_i,
             "fps_excl_init": (len(after) / (ms / 1e3)) if ms > 0 else None,
+            # the solver's own time (the per-frame ``local_ba`` stage is what the tracker spent on it)
+            "local_ba": self._ba_runner.stats(),
         }
 
 

@@ -95,30 +95,26 @@ def test_outputs_and_evaluate(room_seq, tmp_path, capsys):
     assert "ATE (Sim3) RMSE" in capsys.readouterr().out
 
 
-def test_prefetch_gives_the_inline_result(room_seq, tmp_path):
-    """Features extracted ahead in the worker process are the tracker's own: same outputs, byte for byte."""
+@pytest.mark.parametrize("flag", ["--no-prefetch", "--no-ba-worker"])
+def test_worker_processes_give_the_inline_result(room_seq, tmp_path, flag):
+    """Features extracted ahead, and local BA solved, in worker processes: same outputs as inline, byte for byte.
+
+    The BA lands 3 frames after its keyframe either way, so where it ran cannot show in the result.
+    """
     outs = []
-    for flag in ([], ["--no-prefetch"]):
-        out = tmp_path / ("inline" if flag else "prefetch")
-        assert main(["slam", str(room_seq), "--out", str(out), "--seed", "3", *flag]) == 0
+    for flags in ([], [flag]):
+        out = tmp_path / ("inline" if flags else "worker")
+        assert main(["slam", str(room_seq), "--out", str(out), "--seed", "3", *flags]) == 0
         outs.append(out)
     for name in ("trajectory.txt", "keyframes.txt", "map.ply"):
         assert (outs[0] / name).read_bytes() == (outs[1] / name).read_bytes(), name
     stats = json.loads((outs[0] / "stats.json").read_text())
-    assert stats["tracked"] > 30
-
-
-def test_ba_worker_gives_the_inline_result(room_seq, tmp_path):
-    """Local BA solved in the worker process lands at the same frame as inline: same outputs, byte for byte."""
-    outs = []
-    for flag in ([], ["--no-ba-worker"]):
-        out = tmp_path / ("inline" if flag else "worker")
-        assert main(["slam", str(room_seq), "--out", str(out), "--seed", "3", *flag]) == 0
-        outs.append(out)
-    for name in ("trajectory.txt", "keyframes.txt", "map.ply"):
-        assert (outs[0] / name).read_bytes() == (outs[1] / name).read_bytes(), name
-    stats = json.loads((outs[0] / "stats.json").read_text())
+    assert stats["tracked"] > 30 and stats["keyframes"] > 5
     assert stats["config"]["ba_worker"] is True and stats["config"]["mapping"]["ba_lag_frames"] == 3
+    ba = json.loads((outs[1] / "stats.json").read_text())["local_ba"]
+    assert stats["local_ba"]["count"] == ba["count"] > 0
+    assert stats["local_ba"]["in_worker"] == stats["local_ba"]["count"]
+    assert ba["in_worker"] == (0 if flag == "--no-ba-worker" else ba["count"])
 
 
 def test_ba_lag_must_not_be_negative(room_seq, tmp_path, capsys):

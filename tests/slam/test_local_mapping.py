@@ -208,3 +208,5 @@ def test_a_dead_worker_falls_back_to_the_same_inline_result(fresh_ba_pool, caplo
     assert np.array_equal(got.xyz, fresh_ba_pool.solve(problem).xyz)
     assert not runner.worker and fresh_ba_pool._POOL.get("failed")
     assert runner.result(runner.submit(problem)).ok  # and it keeps working, inline
+    st = runner.stats()
+    assert st["count"] == 3 and st["in_worker"] == 1 and st["solve_ms_mean"] > 0
