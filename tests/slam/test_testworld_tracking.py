@@ -29,7 +29,7 @@ def testworld_sequence(tmp_path_factory):
 
 
 REASON = ("testworld V1_01, velocity heading capped at 45 deg/s, slow forward flight (issue 4): 100 % tracked after "
-          "init (met), ATE 3.3 % of the path, cloud median 1.3 m (scale drift at low parallax; far points)")
+          "init (met), ATE 3.3-3.7 % of the path, cloud median 1.3-2.7 m (scale drift at low parallax; far points)")
 
 
 @pytest.mark.xfail(strict=True, raises=AssertionError, reason=REASON)
