@@ -185,9 +185,11 @@ class MappingConfig:
         tracking inserts no keyframe but a forced one (ORB-SLAM's "local mapping busy"). The
         point is fixed by frame count, not the clock, so a run stays reproducible;
         ``SlamConfig.ba_worker`` runs the BA on the other core meanwhile. 0 applies each BA at
-        once. 3 by measurement (docs/slam.md): maze 27 FPS instead of 23 at ATE 1.3 cm (1.2 with
-        0), and testworld still tracks every frame; 2 and 4 lost 24 and 8 testworld frames, and 6
-        lets too few keyframes through (maze ATE 2.4 cm).
+        once. 3 by measurement (docs/slam.md): against 0, 20 % more FPS on the room orbit and
+        testworld and 13 % less wall time in the exploration loop, but 5-25 % fewer FPS on the maze
+        and the noisy room orbit, whose keyframes come every 3-4 frames; testworld still tracks every
+        frame. 2 and 4 lost 24 and 8 testworld frames, and 6 lets too few keyframes through (maze
+        ATE 2.4 cm).
     """
 
     covisibility_min_shared: int = 15
