@@ -9,18 +9,19 @@ seeded run is reproducible with or without the worker.
 
 The worker process is shared by every :class:`BundleAdjustRunner` of the interpreter (tests
 and the exploration loop build many ``Slam`` objects; one spawn serves them all). It is
-started at the first deferred BA and stopped at exit.
+started when the first ``Slam`` that uses it is made, and stopped at exit.
 """
 
 import atexit
 import logging
-from concurrent.futures import Future, ProcessPoolExecutor
+from concurrent.futures import Future
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 
 import numpy as np
 
 from geoexplore.slam import backend
+from geoexplore.slam._spawn import spawn_pool
 
 log = logging.getLogger(__name__)
 
@@ -114,11 +115,8 @@ def _shared_pool():
     pool = _POOL.get("pool")
     if pool is None:
         try:
-            import multiprocessing as mp
-
-            # spawn, not fork: the parent holds OpenCV and GTSAM thread pools that fork would copy mid-state
-            pool = ProcessPoolExecutor(max_workers=1, mp_context=mp.get_context("spawn"), initializer=_init_worker)
-        except (OSError, PermissionError, NotImplementedError) as exc:
+            pool, _POOL["warm"] = spawn_pool(first=(_init_worker, ()))  # GTSAM imported at start-up
+        except (OSError, PermissionError, NotImplementedError, BrokenProcessPool) as exc:
             log.warning("local BA worker unavailable (%s); bundle adjustment runs in the tracking process", exc)
             _POOL["failed"] = True
             return None
@@ -154,12 +152,8 @@ class BundleAdjustRunner:
 
     def start(self) -> None:
         """Boot the worker now (spawn and GTSAM import take ~1 s), so the first BA does not wait for it."""
-        pool = _shared_pool() if self.worker else None
-        if pool is not None and "warm" not in _POOL:
-            try:
-                _POOL["warm"] = pool.submit(_init_worker)
-            except (BrokenProcessPool, RuntimeError) as exc:
-                self._worker_failed(exc)
+        if self.worker:
+            _shared_pool()
 
     def submit(self, problem: BAProblem) -> Future:
         """Start solving ``problem``; the returned future's ``result()`` is its :class:`BASolution`."""

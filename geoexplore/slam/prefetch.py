@@ -10,10 +10,10 @@ so a prefetched run gives the same result as an inline one, bit for bit.
 import logging
 import os
 from collections import deque
-from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 
 from geoexplore.errors import InputFormatError
+from geoexplore.slam._spawn import spawn_pool
 
 log = logging.getLogger(__name__)
 
@@ -89,11 +89,11 @@ class FeaturePrefetcher:
         if not worker:
             return
         try:
-            import multiprocessing as mp
-
-            # spawn, not fork: the parent holds OpenCV and GTSAM thread pools that fork would copy mid-state
-            self._pool = ProcessPoolExecutor(max_workers=1, mp_context=mp.get_context("spawn"),
-                                             initializer=_init_worker, initargs=(camera, orb_config, 1))
+            if self.sources:
+                self._pool, first = spawn_pool(_init_worker, (camera, orb_config, 1),
+                                               first=(_extract_job, (self.sources[0],)))
+                self._pending.append((0, first))
+                self._next = 1
             self._fill()
         except (OSError, PermissionError, BrokenProcessPool, NotImplementedError) as exc:
             log.warning("feature prefetching disabled (%s); extracting in the tracking process", exc)
