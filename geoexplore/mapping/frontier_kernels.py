@@ -161,21 +161,8 @@ def frontier_test(keys, kmin, kmax, nb, tkeys, tvals, blocks):
         if x0 < k0 or x0 > K0 or y0 < k1 or y0 > K1 or z0 < k2 or z0 > K2:
             continue
         for j in range(7):
-            x = x0
-            y = y0
-            z = z0
-            if j == 1:
-                x += 1
-            elif j == 2:
-                x -= 1
-            elif j == 3:
-                y += 1
-            elif j == 4:
-                y -= 1
-            elif j == 5:
-                z += 1
-            elif j == 6:
-                z -= 1
+            # j = 0: the voxel itself; 1..6: its face neighbours
+            x, y, z = (x0, y0, z0) if j == 0 else _face_step(x0, y0, z0, j - 1)
             if x < k0 or x > K0 or y < k1 or y > K1 or z < k2 or z > K2:
                 continue  # outside Ω never counts as unknown
             rx = x - k0
