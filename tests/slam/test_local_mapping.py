@@ -41,17 +41,25 @@ def _slow_sideways_map(n_views: int, step: float, n_mapped: int = 100):
     return scene, m, kfs, obs
 
 
+def _triangulate_newest(cfg):
+    """Process the newest keyframe of the 6 mm-step map and triangulate its new points with ``cfg``.
+
+    Returns (scene, map, new keyframe, observations, mapper, points created).
+    """
+    scene, m, kfs, obs = _slow_sideways_map(n_views=21, step=0.006)
+    mapper = LocalMapper(m, scene.camera.K, cfg)
+    new = kfs[-1]
+    mapper.process_keyframe(new)
+    return scene, m, new, obs, mapper, mapper.create_points(new)
+
+
 @pytest.mark.parametrize("neighbours, expect_points", [(5, False), (20, True)])
 def test_triangulation_reaches_back_to_a_keyframe_with_enough_baseline(neighbours, expect_points):
     # 6 mm per keyframe at ~4.5 m depth: the 5 newest neighbours have baseline/depth < 0.01 and are
     # skipped; only keyframes 8+ back give enough baseline (the slow EuRoC V1_01 hover, issue 4)
-    scene, m, kfs, obs = _slow_sideways_map(n_views=21, step=0.006)
     cfg = MappingConfig(triangulation_neighbours=neighbours, min_baseline_depth_ratio=0.01, min_parallax_deg=1.146,
                         sparse_keyframe_points=0)
-    mapper = LocalMapper(m, scene.camera.K, cfg)
-    new = kfs[-1]
-    mapper.process_keyframe(new)
-    created = mapper.create_points(new)
+    scene, m, new, obs, mapper, created = _triangulate_newest(cfg)
     if not expect_points:
         assert created == 0
         return
@@ -72,14 +80,10 @@ def test_triangulation_reaches_back_to_a_keyframe_with_enough_baseline(neighbour
 def test_sparse_keyframe_triangulates_at_lower_parallax(sparse_points, expect_points):
     # 6 mm per keyframe, only the 3 newest neighbours: baseline/depth 0.004-0.005, parallax < 0.6 deg. The
     # strict checks create nothing; a keyframe counted as sparse (it tracks 100 < 1000 points) does.
-    scene, m, kfs, obs = _slow_sideways_map(n_views=21, step=0.006)
     cfg = MappingConfig(triangulation_neighbours=3, sparse_triangulation_neighbours=3,
                         sparse_keyframe_points=sparse_points, sparse_baseline_depth_ratio=0.003,
                         sparse_parallax_deg=0.3)
-    mapper = LocalMapper(m, scene.camera.K, cfg)
-    new = kfs[-1]
-    mapper.process_keyframe(new)
-    created = mapper.create_points(new)
+    scene, m, new, obs, mapper, created = _triangulate_newest(cfg)
     assert (created >= 10) if expect_points else (created == 0)
     if expect_points:
         idx_new = obs[-1][1]
@@ -92,14 +96,10 @@ def test_sparse_keyframe_triangulates_at_lower_parallax(sparse_points, expect_po
 def test_sparse_keyframe_triangulates_against_more_neighbours(sparse_points, expect_points):
     # ORB-SLAM's strict checks for every keyframe; only the neighbour count differs for a sparse one. The 5
     # newest neighbours lack baseline (previous test), 20 reach back far enough.
-    scene, m, kfs, obs = _slow_sideways_map(n_views=21, step=0.006)
     cfg = MappingConfig(triangulation_neighbours=5, sparse_triangulation_neighbours=20,
                         sparse_keyframe_points=sparse_points, sparse_baseline_depth_ratio=0.01,
                         sparse_parallax_deg=1.146)
-    mapper = LocalMapper(m, scene.camera.K, cfg)
-    new = kfs[-1]
-    mapper.process_keyframe(new)
-    created = mapper.create_points(new)
+    created = _triangulate_newest(cfg)[-1]
     assert (created > 50) if expect_points else (created == 0)
 
 
