@@ -63,7 +63,6 @@ class LocalMapper:
         self.recent: list[int] = []
         self.touched: set[int] = set()  # points whose observations changed: statistics updated once per keyframe
         self.last_ba_ms = 0.0  # this keyframe's BA time in the tracking process (build, wait, apply)
-        self.last_ba_worker_ms = 0.0  # the optimisation time of the BA applied last, where it ran
         self.n_keyframes_seen = 0
         from geoexplore.slam import _kernels
 
@@ -319,7 +318,6 @@ class LocalMapper:
         fut, point_ids, local_ids, kf_id = self._pending
         self._pending = None
         sol = self.runner.result(fut)
-        self.last_ba_worker_ms = sol.time_ms
         if sol.ok:
             self._apply_ba(sol, point_ids, local_ids)
             for k in sorted(self.map.keyframes):
@@ -465,7 +463,6 @@ class LocalMapper:
     def run(self, kf: Keyframe) -> dict:
         """All local-mapping steps for a new keyframe; returns counts and the BA time (ms)."""
         self.last_ba_ms = 0.0
-        self.last_ba_worker_ms = 0.0
         self.touched = set()
         self.sync()  # a forced keyframe (max_frames_between_kf) can arrive before the BA in flight landed
         self.process_keyframe(kf)

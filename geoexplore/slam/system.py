@@ -237,7 +237,7 @@ class Slam:
         if getattr(self, "_vocabulary", None) is None:
             self._vocabulary = Vocabulary.load()
         lc = LoopCloser(m, self.K, vocabulary=self._vocabulary, parent_of=lambda k: self._kf_parent.get(k))
-        lc.settle_map = self.sync  # a loop is verified and corrected on the map with its last BA applied
+        lc.settle_map = self.sync  # a loop is corrected on the map with its last BA applied
         return lc
 
     def _make_atlas(self):
