@@ -122,6 +122,96 @@ def evaluate(gt_tum: Path, ests: list, out: Path, gt_cloud: Path | None = None, 
     return res
 
 
+def study_sequence(args, runs, work: Path, img: Path, name, world, traj, variant, duration):
+    """Record (if needed), run and evaluate one sequence; returns (records, tracked rows, figure links)."""
+    from geoexplore.eval.tables import RunRecord
+    from geoexplore.io.sequences import open_sequence
+    from geoexplore.io.trajectory_files import write_tum
+
+    records, tracked_rows, fig_links = [], [], []
+    print(f"[study] {name}: recording", file=sys.stderr, flush=True)
+    sd = record(work / "seq" / name, world, traj, variant, duration)
+    seq = open_sequence(sd)
+    images = [seq.image(i) for i in range(len(seq))]
+    gt_tum = work / "res" / name / "gt_cam.txt"
+    gt_tum.parent.mkdir(parents=True, exist_ok=True)
+    write_tum(gt_tum, seq.groundtruth_cam)
+    ests, clouds, figs = [], [], {}
+    for r in range(runs):
+        out = work / "res" / name / f"geoexplore_r{r}"
+        print(f"[study] {name}: geoexplore run {r}", file=sys.stderr, flush=True)
+        figs[("geoexplore", r)] = run_geoexplore(seq, images, out, seed=r)
+        est = out.parent / f"geoexplore_run{r}.txt"
+        shutil.copy(out / "trajectory.txt", est)
+        ests.append(est)
+        clouds.append(out / "map.ply")
+        if args.peer_python and args.peer_vocab:
+            pout = work / "res" / name / f"orbslam3_r{r}"
+            print(f"[study] {name}: ORB-SLAM3 run {r}", file=sys.stderr, flush=True)
+            try:
+                load0 = os.getloadavg()[0]
+                p = run_peer(args.peer_python, str(SHARED / "tools" / "orbslam3_peer"), sd, args.peer_vocab,
+                             args.peer_settings, pout)
+                p["load"] = 0.5 * (load0 + os.getloadavg()[0])
+                pest = pout.parent / f"orbslam3_run{r}.txt"
+                if (pout / "est.txt").is_file() and (pout / "est.txt").stat().st_size > 0:
+                    shutil.copy(pout / "est.txt", pest)
+                    ests.append(pest)
+                figs[("orbslam3", r)] = {"fps": p["fps"], "tracked": p["tracked"], "load": p["load"]}
+            except subprocess.CalledProcessError as exc:
+                print(f"  peer failed: {exc}", file=sys.stderr)
+    gt_cloud = sd / "gt_cloud.ply"
+    ev = evaluate(gt_tum, ests, work / "res" / name / "eval")
+    geo_ests = [e for e in ests if e.name.startswith("geoexplore")]
+    evc = evaluate(gt_tum, geo_ests, work / "res" / name / "eval_cloud", gt_cloud, clouds) \
+        if gt_cloud.is_file() else None
+    # per-estimate APE and cloud medians, keyed by file stem
+    ape = _estimates(ev)
+    cloud = _estimates(evc) if evc else {}
+    for (system, r), f in figs.items():
+        stem = f"{system}_run{r}"
+        e = ape.get(stem, {})
+        c = cloud.get(stem, {})
+        records.append(RunRecord(name, "geoexplore" if system == "geoexplore" else "ORB-SLAM3", str(r),
+                                 ape_rmse=e.get("rmse"), n_points=f.get("points"),
+                                 cloud_median=c.get("cloud_median"), time_s=f.get("time_s"), fps=f.get("fps")))
+        tracked_rows.append((name, system, r, f.get("tracked"), f.get("loops"), f.get("fps"), f.get("cpu_ms"),
+                             f.get("load")))
+    for src_dir, figs_wanted in ((work / "res" / name / "eval", ("fig09", "fig10", "fig11")),
+                                 (work / "res" / name / "eval_cloud", ("fig12", "fig13"))):
+        for png in sorted(src_dir.glob("fig*.png")) if src_dir.is_dir() else []:
+            if png.name[:5] in figs_wanted:
+                dst = img / f"{name}_{png.name}"
+                shutil.copy(png, dst)
+                fig_links.append((name, png.name[:5], dst))
+    return records, tracked_rows, fig_links
+
+
+def _save_sequence(path: Path, runs: int, records, tracked_rows, fig_links) -> None:
+    """The sequence's figures as JSON, written atomically: a later run of the study reuses them."""
+    from dataclasses import asdict
+
+    data = {"runs": runs, "records": [asdict(r) for r in records], "tracked_rows": [list(r) for r in tracked_rows],
+            "fig_links": [[n, f, str(p)] for n, f, p in fig_links]}
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(data))
+    os.replace(tmp, path)
+
+
+def _load_sequence(path: Path, runs: int):
+    """(records, tracked rows, figure links) saved by :func:`_save_sequence`, or None (absent, other runs)."""
+    from geoexplore.eval.tables import RunRecord
+
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+    if data.get("runs") != runs:
+        return None
+    return ([RunRecord(**r) for r in data["records"]], [tuple(r) for r in data["tracked_rows"]],
+            [(n, f, Path(p)) for n, f, p in data["fig_links"]])
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="4 short sequences, 1 run, Fig. 14 on one sequence")
@@ -133,6 +223,8 @@ def main(argv=None) -> int:
     ap.add_argument("--peer-vocab", default=None)
     ap.add_argument("--peer-settings", default=str(SHARED / "tools" / "orbslam3_peer" / "settings" / "synth640.yaml"))
     ap.add_argument("--only", nargs="*", default=None, help="run only these sequence names")
+    ap.add_argument("--fresh", action="store_true",
+                    help="run every sequence again (default: keep the figures an earlier run left in --work)")
     args = ap.parse_args(argv)
     runs = args.runs or (1 if args.quick else 3)
     grid = QUICK if args.quick else FULL
@@ -141,68 +233,30 @@ def main(argv=None) -> int:
     work, img = Path(args.work), Path(args.img)
     img.mkdir(parents=True, exist_ok=True)
 
-    from geoexplore.eval.tables import RunRecord, summarize_runs, to_markdown
+    from geoexplore.eval.tables import summarize_runs, to_markdown
     from geoexplore.io.sequences import open_sequence
-    from geoexplore.io.trajectory_files import write_tum
 
-    records, tracked_rows, fig_links = [], [], []
+    records, tracked_rows, fig_links, failures = [], [], [], []
     t_study = time.perf_counter()
     for name, world, traj, variant, duration in grid:
-        print(f"[study] {name}: recording", file=sys.stderr, flush=True)
-        sd = record(work / "seq" / name, world, traj, variant, duration)
-        seq = open_sequence(sd)
-        images = [seq.image(i) for i in range(len(seq))]
-        gt_tum = work / "res" / name / "gt_cam.txt"
-        gt_tum.parent.mkdir(parents=True, exist_ok=True)
-        write_tum(gt_tum, seq.groundtruth_cam)
-        ests, clouds, figs = [], [], {}
-        for r in range(runs):
-            out = work / "res" / name / f"geoexplore_r{r}"
-            print(f"[study] {name}: geoexplore run {r}", file=sys.stderr, flush=True)
-            figs[("geoexplore", r)] = run_geoexplore(seq, images, out, seed=r)
-            est = out.parent / f"geoexplore_run{r}.txt"
-            shutil.copy(out / "trajectory.txt", est)
-            ests.append(est)
-            clouds.append(out / "map.ply")
-            if args.peer_python and args.peer_vocab:
-                pout = work / "res" / name / f"orbslam3_r{r}"
-                print(f"[study] {name}: ORB-SLAM3 run {r}", file=sys.stderr, flush=True)
-                try:
-                    load0 = os.getloadavg()[0]
-                    p = run_peer(args.peer_python, str(SHARED / "tools" / "orbslam3_peer"), sd, args.peer_vocab,
-                                 args.peer_settings, pout)
-                    p["load"] = 0.5 * (load0 + os.getloadavg()[0])
-                    pest = pout.parent / f"orbslam3_run{r}.txt"
-                    if (pout / "est.txt").is_file() and (pout / "est.txt").stat().st_size > 0:
-                        shutil.copy(pout / "est.txt", pest)
-                        ests.append(pest)
-                    figs[("orbslam3", r)] = {"fps": p["fps"], "tracked": p["tracked"], "load": p["load"]}
-                except subprocess.CalledProcessError as exc:
-                    print(f"  peer failed: {exc}", file=sys.stderr)
-        gt_cloud = sd / "gt_cloud.ply"
-        ev = evaluate(gt_tum, ests, work / "res" / name / "eval")
-        geo_ests = [e for e in ests if e.name.startswith("geoexplore")]
-        evc = evaluate(gt_tum, geo_ests, work / "res" / name / "eval_cloud", gt_cloud, clouds) \
-            if gt_cloud.is_file() else None
-        # per-estimate APE and cloud medians, keyed by file stem
-        ape = _estimates(ev)
-        cloud = _estimates(evc) if evc else {}
-        for (system, r), f in figs.items():
-            stem = f"{system}_run{r}"
-            e = ape.get(stem, {})
-            c = cloud.get(stem, {})
-            records.append(RunRecord(name, "geoexplore" if system == "geoexplore" else "ORB-SLAM3", str(r),
-                                     ape_rmse=e.get("rmse"), n_points=f.get("points"),
-                                     cloud_median=c.get("cloud_median"), time_s=f.get("time_s"), fps=f.get("fps")))
-            tracked_rows.append((name, system, r, f.get("tracked"), f.get("loops"), f.get("fps"), f.get("cpu_ms"),
-                                 f.get("load")))
-        for src_dir, figs_wanted in ((work / "res" / name / "eval", ("fig09", "fig10", "fig11")),
-                                     (work / "res" / name / "eval_cloud", ("fig12", "fig13"))):
-            for png in sorted(src_dir.glob("fig*.png")) if src_dir.is_dir() else []:
-                if png.name[:5] in figs_wanted:
-                    dst = img / f"{name}_{png.name}"
-                    shutil.copy(png, dst)
-                    fig_links.append((name, png.name[:5], dst))
+        # each sequence's figures are kept as soon as they exist: a crash or Ctrl-C later loses none,
+        # and the next run of the study picks up where this one stopped (--fresh: run them all again)
+        saved = work / "res" / name / "study.json"
+        got = None if args.fresh else _load_sequence(saved, runs)
+        if got is not None:
+            print(f"[study] {name}: results of an earlier run kept ({saved})", file=sys.stderr, flush=True)
+        else:
+            try:
+                got = study_sequence(args, runs, work, img, name, world, traj, variant, duration)
+            except Exception as exc:  # noqa: BLE001 - one failing sequence must not cost the others
+                print(f"[study] {name}: FAILED: {type(exc).__name__}: {exc}", file=sys.stderr, flush=True)
+                failures.append((name, f"{type(exc).__name__}: {exc}"))
+                continue
+            saved.parent.mkdir(parents=True, exist_ok=True)
+            _save_sequence(saved, runs, *got)
+        records += got[0]
+        tracked_rows += got[1]
+        fig_links += got[2]
 
     # Fig. 14: ATE and FPS against the downscale factor, on the first sequence
     name0 = grid[0][0]
@@ -219,14 +273,16 @@ def main(argv=None) -> int:
     _plot_fig14(f14, img / "fig14_downscale.png", name0)
 
     rows = summarize_runs(records)
-    doc = _document(args, grid, runs, rows, tracked_rows, fig_links, f14, img, to_markdown,
+    doc = _document(args, grid, runs, rows, tracked_rows, fig_links, f14, img, to_markdown, failures,
                     time.perf_counter() - t_study)
     doc_path = Path(args.doc)
     if doc_path.is_file():  # keep the hand-written notes of an earlier version below the generated part
         old = doc_path.read_text()
         if NOTES in old:
             doc += "\n" + old[old.index(NOTES):]
-    doc_path.write_text(doc)
+    tmp = doc_path.with_name(doc_path.name + ".tmp")
+    tmp.write_text(doc)
+    os.replace(tmp, doc_path)
     print(doc)
     return 0
 
@@ -263,7 +319,8 @@ def _plot_fig14(rows, path: Path, name: str) -> None:
     plt.close(fig)
 
 
-def _document(args, grid, runs, rows, tracked_rows, fig_links, f14, img, to_markdown, elapsed) -> str:
+def _document(args, grid, runs, rows, tracked_rows, fig_links, f14, img, to_markdown, failures,
+              elapsed) -> str:
     rel = Path("img") / img.name
     lines = ["# SLAM study: geoexplore and ORB-SLAM3 on simulator sequences (thesis ch. 4)", "",
              f"Generated by `python benchmarks/slam_study.py{' --quick' if args.quick else ''}` "
@@ -275,6 +332,9 @@ def _document(args, grid, runs, rows, tracked_rows, fig_links, f14, img, to_mark
         how = (f"pattern `{traj}` at {speed} m/s" if traj in ("orbit", "figure8", "lawnmower")
                else f"EuRoC `{traj}` with `--fit-to-world --heading velocity`")
         lines.append(f"- `{name}`: world `{world}`, {how}, noise `{noise}`, first {duration:g} s")
+    if failures:
+        lines += ["", "Sequences that failed (the study went on without them):", ""]
+        lines += [f"- `{name}`: {why}" for name, why in failures]
     lines += ["", "## Tables 2 and 3 (median over runs)", "",
               "APE = ATE RMSE after Sim(3) over all tracked frames (evaluation toolkit); points = map points; "
               "cloud error = median distance of the map points to the ground-truth cloud after the trajectory's "

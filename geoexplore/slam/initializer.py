@@ -260,18 +260,33 @@ def reconstruct_two_view(uv1, uv2, K, config: InitConfig | None = None, seed: in
         return TwoViewResult(False, f"median keypoint motion {flow:.2f} px: camera static")
     sigma = config.sigma
     cv2.setRNGSeed(int(seed))
-    H, _ = cv2.findHomography(uv1, uv2, cv2.RANSAC, float(np.sqrt(CHI2_2DOF) * sigma),
-                              maxIters=config.ransac_iterations * 10, confidence=0.999)
+    try:
+        H, _ = cv2.findHomography(uv1, uv2, cv2.RANSAC, float(np.sqrt(CHI2_2DOF) * sigma),
+                                  maxIters=config.ransac_iterations * 10, confidence=0.999)
+    except cv2.error as exc:
+        log.debug("homography RANSAC failed: %s", exc)
+        H = None
     K = np.asarray(K, np.float64)
     # The essential matrix by the 5-point solver is better conditioned than E = K^T F K from the
     # 8-point F (it is a valid E by construction); it is scored as F = K^-T E K^-1 like ORB-SLAM's F.
-    E, _ = cv2.findEssentialMat(uv1, uv2, K, cv2.RANSAC, 0.999, float(np.sqrt(CHI2_1DOF) * sigma),
-                                maxIters=config.ransac_iterations * 5)
+    F = None
+    thr = float(np.sqrt(CHI2_1DOF) * sigma)
+    try:
+        E, _ = cv2.findEssentialMat(uv1, uv2, K, cv2.RANSAC, 0.999, thr, maxIters=config.ransac_iterations * 5)
+    except cv2.error as exc:
+        # OpenCV's RANSAC 5-point solver asserts on some inputs whatever the seed (solvePoly's leading
+        # coefficient ~0; seen on a testworld lawnmower frame pair). USAC's 5-point path (deterministic,
+        # its own fixed seed) does not: use it for that pair.
+        log.debug("essential-matrix RANSAC failed (%s); trying USAC", exc)
+        try:
+            E, _ = cv2.findEssentialMat(uv1, uv2, K, cv2.USAC_DEFAULT, 0.999, thr,
+                                        maxIters=config.ransac_iterations * 5)
+        except cv2.error as exc2:
+            log.debug("essential-matrix USAC failed too (%s)", exc2)
+            E = None
     if E is not None and E.shape == (3, 3):
         Kinv = np.linalg.inv(K)
         F = Kinv.T @ E @ Kinv
-    else:
-        F = None
     SH, inl_h = homography_score(H, uv1, uv2, sigma) if H is not None else (0.0, np.zeros(n, bool))
     if F is not None and F.shape == (3, 3):
         SF, inl_f = fundamental_score(F, uv1, uv2, sigma)

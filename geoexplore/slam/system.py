@@ -72,6 +72,13 @@ class TrackResult:
         return self.state in ("ok", "relocalized")
 
 
+def _cv2_error():
+    """``cv2.error`` (not a RuntimeError), imported only when an exception is being matched."""
+    import cv2
+
+    return cv2.error
+
+
 def _inv(T):
     R, t = T[:3, :3], T[:3, 3]
     out = np.eye(4)
@@ -348,8 +355,8 @@ class Slam:
         timer = StageTimer()
         try:
             result = self._track(img, float(timestamp), timer, features)
-        except (np.linalg.LinAlgError, RuntimeError, ValueError, FloatingPointError) as exc:
-            # numerical trouble in one frame must not end the run: count it as lost
+        except (np.linalg.LinAlgError, RuntimeError, ValueError, FloatingPointError, _cv2_error()) as exc:
+            # numerical trouble in one frame (an OpenCV assertion included) must not end the run: count it as lost
             log.warning("frame %d (t=%.6f): tracking failed: %s", self._frame_index, timestamp, exc)
             self.state = "lost" if self.map.keyframes else "not_initialized"
             self._velocity = None
@@ -709,6 +716,20 @@ class Slam:
         kfs = sorted(m.keyframes.values(), key=lambda k: k.timestamp)
         return Trajectory(np.array([k.timestamp for k in kfs], np.float64),
                           np.array([k.T_world_cam for k in kfs]).reshape(-1, 4, 4))
+
+    def tracked_map_points(self) -> np.ndarray:
+        """(n, 3) float64 map points the last frame tracked (ORB-SLAM's ``GetTrackedMapPoints``).
+
+        The matches that survived the frame's pose optimisation and are still in the map, at
+        their current positions in the SLAM world; empty unless the last frame was tracked.
+        """
+        f = self._last
+        if f is None or self.state not in ("ok", "relocalized"):
+            return np.zeros((0, 3))
+        ids = f.point_ids[(f.point_ids >= 0) & ~f.outlier]
+        pts = self.map.points
+        ids = np.fromiter((i for i in ids.tolist() if i in pts), np.int64)
+        return self.map.gather(ids, "xyz")[0] if ids.size else np.zeros((0, 3))
 
     def map_points(self) -> np.ndarray:
         """(n, 3) float64 map points of the main map, SLAM world frame."""

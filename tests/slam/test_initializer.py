@@ -112,3 +112,48 @@ def test_tum_consecutive_relative_rotation(shared_data):
     assert len(errs) >= 8
     assert np.median(errs) < 2.0
     assert np.mean(errs < 2.0) >= 0.7
+
+
+DATA = __import__("pathlib").Path(__file__).resolve().parents[1] / "data" / "slam"
+
+
+def test_essential_solver_assertion_does_not_escape():
+    """A real matched pair on which OpenCV's 5-point RANSAC asserts (solvePoly) for every seed."""
+    import cv2
+
+    d = np.load(DATA / "essential_solvepoly.npz")
+    cv2.setRNGSeed(0)
+    try:
+        cv2.findEssentialMat(d["uv1"], d["uv2"], d["K"], cv2.RANSAC, 0.999, 1.96, maxIters=1000)
+        raised = False
+    except cv2.error:
+        raised = True
+    res = reconstruct_two_view(d["uv1"], d["uv2"], d["K"], InitConfig(), seed=0)  # must not raise
+    assert isinstance(res.reason, str)
+    if raised:
+        # USAC's essential matrix was scored beside the homography (rh = S_H / (S_H + S_F) < 1)
+        assert res.rh < 1.0
+
+
+def test_essential_ransac_failure_falls_back_to_usac(monkeypatch):
+    """When the RANSAC 5-point solver raises, USAC's 5-point path gives the essential matrix."""
+    import cv2
+
+    scene = make_scene(1200, 2, "orbit", step=0.25, seed=1)
+    ua, ub, _ = _pairs(scene)
+    real = cv2.findEssentialMat
+    methods = []
+
+    def ransac_broken(p1, p2, K, method, *args, **kwargs):
+        methods.append(method)
+        if method == cv2.RANSAC:
+            raise cv2.error("solvePoly assertion")
+        return real(p1, p2, K, method, *args, **kwargs)
+
+    monkeypatch.setattr(cv2, "findEssentialMat", ransac_broken)
+    res = reconstruct_two_view(ua, ub, scene.camera.K, InitConfig(), seed=0)
+    assert methods == [cv2.RANSAC, cv2.USAC_DEFAULT]
+    assert res, res.reason
+    assert res.model == "F"
+    T_true = scene.T_cam_world(1) @ scene.poses[0]
+    assert np.degrees(rotation_angle(res.T_c2_c1[:3, :3].T @ T_true[:3, :3])) < 0.5

@@ -122,6 +122,50 @@ def test_wrong_image_size_is_a_clear_error():
         Slam("not a camera")
 
 
+def test_tracked_map_points_are_the_last_frames_inliers(room60):
+    """ORB-SLAM's GetTrackedMapPoints: map points of the last tracked frame, in view of its pose."""
+    stamps, imgs, _ = room60
+    slam, results = run(imgs[:40], stamps[:40])
+    last = results[-1]
+    assert last.tracked
+    P = slam.tracked_map_points()
+    assert P.shape[1] == 3 and 0.8 * last.n_inliers <= len(P) <= last.n_inliers
+    # every one is a point of the map, and projects into the frame it was tracked in
+    M = {tuple(p) for p in slam.map_points().tolist()}
+    assert all(tuple(p) in M for p in P.tolist())
+    T_cw = np.linalg.inv(last.T_world_cam)
+    pc = P @ T_cw[:3, :3].T + T_cw[:3, 3]
+    uv, in_front = ARDRONE_FRONT.project(pc)
+    assert in_front.all()
+    assert ((uv >= -1) & (uv <= [ARDRONE_FRONT.width, ARDRONE_FRONT.height])).all()
+    # a frame that cannot be tracked leaves none
+    slam.track(np.full((360, 640), 128, np.uint8), stamps[39] + 0.05)
+    assert slam.tracked_map_points().shape == (0, 3)
+
+
+def test_opencv_assertion_in_a_frame_is_a_lost_frame(room60, monkeypatch):
+    """cv2.error is not a RuntimeError: an OpenCV assertion in one frame must not end the run."""
+    import cv2
+
+    import geoexplore.slam.system as system
+
+    stamps, imgs, _ = room60
+    real, calls = system.reconstruct_two_view, []
+
+    def first_raises(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 1:
+            raise cv2.error("solvePoly assertion")
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(system, "reconstruct_two_view", first_raises)
+    slam, results = run(imgs[:30], stamps[:30])
+    assert len(calls) >= 2
+    states = [r.state for r in results]
+    assert "ok" in states  # it initialised on a later frame
+    assert states[:states.index("ok")] == ["not_initialized"] * states.index("ok")
+
+
 def test_textureless_frames_never_initialise():
     slam = Slam(ARDRONE_FRONT)
     for i in range(5):
