@@ -40,7 +40,9 @@ BA_MODES = {  # --ba: where local BA runs and when it lands (docs/slam.md, Concu
     "worker": {"ba_worker": True},  # the default: in a worker process, applied 3 frames later
     "inline": {"ba_worker": False},  # the same run, solved in the tracking process
     "sync": {"ba_worker": False, "ba_lag_frames": 0},  # applied at once: the tracker waits (session 3)
+    "worker-every2": {"ba_worker": True, "ba_every": 2},  # BA on every second keyframe (default until session 6)
 }
+MAPPING_KEYS = ("ba_lag_frames", "ba_every")  # the BA_MODES entries that belong to MappingConfig
 
 
 def run_geoexplore(seq, images, downscale, extractor, seed, ba="worker"):
@@ -54,7 +56,7 @@ def run_geoexplore(seq, images, downscale, extractor, seed, ba="worker"):
     if downscale != 1.0:
         images = [cv2.resize(im, (cam.width, cam.height), interpolation=cv2.INTER_AREA) for im in images]
     mode = dict(BA_MODES[ba])
-    mapping = MappingConfig(**({"ba_lag_frames": mode.pop("ba_lag_frames")} if "ba_lag_frames" in mode else {}))
+    mapping = MappingConfig(**{k: mode.pop(k) for k in MAPPING_KEYS if k in mode})
     slam = Slam(cam, SlamConfig(orb=OrbConfig(method=extractor), mapping=mapping, seed=seed, **mode))
     t_init = None
     n_after = 0

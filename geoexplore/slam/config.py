@@ -176,8 +176,11 @@ class MappingConfig:
     kf_cull_redundancy : float
         Cull a keyframe when this fraction of its points are seen in >= 3 other keyframes (0.9).
     ba_every : int
-        Run local BA on every n-th keyframe (1: every keyframe, as ORB-SLAM when it is not interrupted;
-        2 measured the same ATE on the room orbit at 22 % less CPU, docs/slam.md).
+        Run local BA on every n-th keyframe (1: every keyframe, as ORB-SLAM when it is not interrupted).
+        1 by measurement (session 6): 2 saves CPU and gave the same ATE on the room orbit, but fast
+        blurred flight lets the scale collapse between the skipped BAs, 30x within 3 s on the room
+        figure 8 (difficult): ATE 175 -> 2.3 cm with 1; room V1_01 medium 7.9 -> 4.8 cm, room V2_01
+        difficult 5.2 -> 2.1 cm, testworld figure 8 medium 18.0 -> 14.5 cm.
     ba_lag_frames : int
         Let tracking go on while local BA runs, as ORB-SLAM's local-mapping thread does: a BA
         submitted at a keyframe is applied before the frame ``ba_lag_frames`` later is tracked
@@ -207,7 +210,7 @@ class MappingConfig:
     ba_fixed: int = 2
     ba_iterations: int = 5
     kf_cull_redundancy: float = 0.9
-    ba_every: int = 2
+    ba_every: int = 1
     ba_lag_frames: int = 3
 
 
