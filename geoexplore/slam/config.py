@@ -177,10 +177,10 @@ class MappingConfig:
         Cull a keyframe when this fraction of its points are seen in >= 3 other keyframes (0.9).
     ba_every : int
         Run local BA on every n-th keyframe (1: every keyframe, as ORB-SLAM when it is not interrupted).
-        1 by measurement (session 6): 2 saves CPU and gave the same ATE on the room orbit, but fast
-        blurred flight lets the scale collapse between the skipped BAs, 30x within 3 s on the room
-        figure 8 (difficult): ATE 175 -> 2.3 cm with 1; room V1_01 medium 7.9 -> 4.8 cm, room V2_01
-        difficult 5.2 -> 2.1 cm, testworld figure 8 medium 18.0 -> 14.5 cm.
+        1 by measurement (session 6, docs/benchmarks/slam.md): 2 saves CPU, but fast blurred flight
+        lets the scale collapse between the skipped BAs, 30x within 3 s on the room figure 8
+        (difficult): ATE 175 -> 2.3 cm with 1. Over the study's 54 sequences 1 gives lower ATE on 32
+        (geometric mean ratio 0.92, room 0.84), but tracks less of three testworld EuRoC flights.
     ba_lag_frames : int
         Let tracking go on while local BA runs, as ORB-SLAM's local-mapping thread does: a BA
         submitted at a keyframe is applied before the frame ``ba_lag_frames`` later is tracked

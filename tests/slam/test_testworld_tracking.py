@@ -28,8 +28,9 @@ def testworld_sequence(tmp_path_factory):
     return out
 
 
-REASON = ("testworld V1_01, velocity heading capped at 45 deg/s, slow forward flight (issue 4): 100 % tracked after "
-          "init (met), ATE 3.3-3.7 % of the path, cloud median 1.3-2.7 m (scale drift at low parallax; far points)")
+REASON = ("testworld V1_01, velocity heading capped at 45 deg/s, slow forward flight (issue 4): 86 % tracked after "
+          "init since local BA runs on every keyframe (100 % on every second), ATE 17 % of the path (3.6 %), cloud "
+          "median 4.2 m (2.6 m): scale drift at low parallax; far points")
 
 
 @pytest.mark.xfail(strict=True, raises=AssertionError, reason=REASON)
