@@ -221,7 +221,10 @@ class SlamConfig:
     Attributes
     ----------
     seed : int
-        Seeds every RANSAC; a seeded run is reproducible.
+        Passed to ``cv2.setRNGSeed`` before every RANSAC; a seeded run is reproducible. OpenCV's
+        RANSAC estimators (``findHomography``, ``findEssentialMat``, ``solvePnPRansac``) draw from
+        their own fixed-seed generator, so today seeds 0, 1 and 2 give identical runs (all 54
+        sequences of docs/slam_study_full.md): repeated runs measure the machine, not the seed.
     local_ba : bool
         Run GTSAM local bundle adjustment on each new keyframe.
     loop_closing : bool
