@@ -7,8 +7,9 @@ geoexplore/slam/backend.py are measured, not guessed:
   one vectorised CustomFactor (``solver="gtsam"``, the reference) side by side in CPU time,
   and vs one GenericProjectionFactorCal3_S2 per point with the points pinned by
   NonlinearEqualityPoint3 or by tight priors;
-* local BA: Levenberg–Marquardt with landmarks-first (Schur) ordering and gauge priors
-  (geoexplore) vs COLAMD ordering, vs NonlinearEqualityPose3 gauge, vs iSAM2 (one
+* local BA: Levenberg–Marquardt with landmarks-first (Schur) ordering, with the fixed keyframes as
+  constant cameras (TriangulationFactor, geoexplore since session 7) vs as pose variables pinned by
+  gauge priors (before), vs COLAMD ordering, vs NonlinearEqualityPose3 gauge, vs iSAM2 (one
   batch update plus relinearising updates);
 * pose graph and global BA at the sizes of a small loop.
 
@@ -152,9 +153,21 @@ def ba_variant(pert, pts, obs, variant, iters=10):
         v.insert(X(i), gtsam.Pose3(invert(T)))
     for j, p in pts.items():
         v.insert(L(j), p)
+    fixed = (0, 1)
+    cams = {i: gtsam.PinholeCameraCal3_S2(gtsam.Pose3(invert(pert[i])), cal) for i in fixed}
     for i, j, u, vv, lv in obs:
-        g.add(gtsam.GenericProjectionFactorCal3_S2(np.array([u, vv]), models[lv], X(i), L(j), cal))
-    for i in (0, 1):
+        if variant == "constants" and i in cams:  # a fixed keyframe as a constant camera (no pose variable)
+            g.add(gtsam.TriangulationFactorCal3_S2(cams[i], np.array([u, vv]), models[lv], L(j)))
+        else:
+            g.add(gtsam.GenericProjectionFactorCal3_S2(np.array([u, vv]), models[lv], X(i), L(j), cal))
+    if variant == "constants":
+        v = gtsam.Values()
+        for i, T in pert.items():
+            if i not in fixed:
+                v.insert(X(i), gtsam.Pose3(invert(T)))
+        for j, p in pts.items():
+            v.insert(L(j), p)
+    for i in fixed if variant != "constants" else ():
         if variant == "equality":
             g.add(gtsam.NonlinearEqualityPose3(X(i), v.atPose3(X(i))))
         else:
@@ -172,15 +185,16 @@ def ba_variant(pert, pts, obs, variant, iters=10):
         return g.error(r)
     p = gtsam.LevenbergMarquardtParams()
     p.setMaxIterations(iters)
-    if variant in ("schur", "equality"):
+    if variant in ("schur", "equality", "constants"):
         o = gtsam.Ordering()
         for j in pts:
             o.push_back(L(j))
         for i in pert:
-            o.push_back(X(i))
+            if variant != "constants" or i not in fixed:
+                o.push_back(X(i))
         p.setOrdering(o)
     r = gtsam.LevenbergMarquardtOptimizer(g, v, p).optimize()
-    return g.error(r)
+    return g.error(r)  # the constants variant has no gauge priors, whose error is ~0 at the optimum
 
 
 def report(rows, pose_rows):
@@ -244,10 +258,11 @@ def main(argv=None):
         pert, pts, obs = ba_problem(nk, n, rng)
         ms, res = timeit(functools.partial(backend.local_bundle_adjust, pert, {0, 1}, pts, obs, K),
                          max(1, args.repeat // 2))
-        rows.append(("local_bundle_adjust (geoexplore: LM, Schur order, priors, 5+10 it.)",
+        rows.append(("local_bundle_adjust (geoexplore: LM, Schur order, fixed keyframes as constants, 5+10 it.)",
                      f"{nk} kf, {n} pts, {len(obs)} obs", ms,
                      f"rms {res.initial_rms_px:.2f} -> {res.final_rms_px:.2f} px"))
-        for variant in ("schur", "colamd", "equality", "isam2-defaults", "isam2-relinearise-every-update"):
+        for variant in ("schur", "constants", "colamd", "equality", "isam2-defaults",
+                        "isam2-relinearise-every-update"):
             ms2, e = timeit(functools.partial(ba_variant, pert, pts, obs, variant), 1)
             rows.append((f"robust BA 10 it., {variant}", f"{nk} kf, {n} pts", ms2, f"error {e:.0f}"))
 

@@ -91,17 +91,16 @@ class BASolution:
 def solve(problem: BAProblem) -> BASolution:
     """Run :func:`backend.local_bundle_adjust` on ``problem`` (in whichever process calls it)."""
     poses = {int(k): T for k, T in zip(problem.kf_ids.tolist(), problem.poses)}
-    xyz = {int(p): X for p, X in zip(problem.pt_ids.tolist(), problem.xyz)}
-    res = backend.local_bundle_adjust(poses, set(problem.fixed_ids), xyz, problem.observations, problem.K,
-                                      iterations=0, first_pass_iterations=problem.iterations)
+    res = backend.local_bundle_adjust(poses, set(problem.fixed_ids), (problem.pt_ids, problem.xyz),
+                                      problem.observations, problem.K, iterations=0,
+                                      first_pass_iterations=problem.iterations)
     kf_ids = np.fromiter(res.kf_poses, np.int64, len(res.kf_poses))
-    pt_ids = np.fromiter(res.point_xyz, np.int64, len(res.point_xyz))
+    pt_ids, xyz = res.extra.get("point_rows", (problem.pt_ids, problem.xyz))
     out = np.array(sorted(res.outlier_observations), np.int64).reshape(-1, 2)
     return BASolution(bool(res.ok), res.reason, kf_ids,
                       np.array([res.kf_poses[k] for k in kf_ids.tolist()], np.float64).reshape(-1, 4, 4),
-                      pt_ids, np.array([np.ravel(res.point_xyz[p]) for p in pt_ids.tolist()],
-                                       np.float64).reshape(-1, 3),
-                      out, float(res.time_ms))
+                      np.asarray(pt_ids, np.int64), np.asarray(xyz, np.float64).reshape(-1, 3), out,
+                      float(res.time_ms))
 
 
 def _init_worker() -> None:

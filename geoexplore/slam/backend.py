@@ -432,14 +432,22 @@ def _obs_arrays(observations):
     return arr[:, 0].astype(np.int64), arr[:, 1].astype(np.int64), arr[:, 2:4].copy(), arr[:, 4]
 
 
-def _obs_chi2(K, kf_poses, point_xyz, kf, pt, uv, inv_sigma):
-    """Whitened squared errors per observation (inf when behind the camera) and pixel errors."""
-    chi = np.empty(len(kf))
-    px = np.empty(len(kf))
-    P = np.array([point_xyz[j] for j in pt]).reshape(-1, 3)
-    for i in np.unique(kf):
-        m = kf == i
-        proj, pc = _project(K, kf_poses[int(i)], P[m])
+def _kf_groups(kf: np.ndarray) -> list:
+    """``[(kf_id, observation indices)]`` per keyframe, built once per BA for :func:`_obs_chi2`."""
+    order = np.argsort(kf, kind="stable")
+    ids, starts = np.unique(kf[order], return_index=True)
+    return list(zip(ids.tolist(), np.split(order, starts[1:])))
+
+
+def _obs_chi2(K, kf_poses, P, groups, uv, inv_sigma):
+    """Whitened squared errors per observation (inf when behind the camera) and pixel errors.
+
+    ``P`` (m, 3) holds the observed point of each observation; ``groups`` is :func:`_kf_groups`.
+    """
+    chi = np.empty(len(P))
+    px = np.empty(len(P))
+    for i, m in groups:
+        proj, pc = _project(K, kf_poses[i], P[m])
         d = proj - uv[m]
         sq = np.einsum("ij,ij->i", d, d)
         c = sq * inv_sigma[m] ** 2
@@ -468,17 +476,19 @@ def local_bundle_adjust(
 ) -> BAResult:
     """Local bundle adjustment of keyframe poses and map points in GTSAM (ORB-SLAM's LocalBundleAdjustment).
 
-    The graph has one pose ``X(i)`` (GTSAM ``Pose3`` = ``T_world_cam``) per keyframe
+    The graph has one pose ``X(i)`` (GTSAM ``Pose3`` = ``T_world_cam``) per free keyframe
     and one ``L(j)`` per point, and one ``GenericProjectionFactorCal3_S2`` per
-    observation with a Huber kernel on an isotropic noise of ``scale_factor**level``
-    pixels. It runs like ORB-SLAM: ``first_pass_iterations`` LM iterations with
-    the robust kernel, then observations with chi-square > ``chi2`` or behind the
-    camera are removed and ``iterations`` more run without the kernel. Finally
-    every observation of a point seen at least twice is classified against ``chi2``
-    again. Points seen by a single keyframe are not optimised (their depth is free).
+    observation (``TriangulationFactorCal3_S2`` in a fixed keyframe) with a Huber kernel
+    on an isotropic noise of ``scale_factor**level`` pixels. It runs like ORB-SLAM:
+    ``first_pass_iterations`` LM iterations with the robust kernel, then observations
+    with chi-square > ``chi2`` or behind the camera are removed and ``iterations`` more
+    run without the kernel. Finally every observation of a point seen at least twice is
+    classified against ``chi2`` again. Points seen by a single keyframe are not
+    optimised (their depth is free).
 
-    Gauge: ``fixed_kf_ids`` are pinned by priors of sigma 1e-6 (the returned poses
-    of fixed keyframes are the input ones, bit for bit). A monocular map has 7
+    Gauge: ``fixed_kf_ids`` are constant cameras, not variables: their observations are
+    ``TriangulationFactorCal3_S2`` factors on the point alone (the returned poses of fixed
+    keyframes are the input ones, bit for bit). A monocular map has 7
     gauge freedoms (pose + scale), so at least 2 keyframes must be fixed; when
     fewer are given, the oldest (smallest id) observed keyframes are added to the
     fixed set until there are 2 (``extra["fixed_kf_ids"]`` reports the set).
@@ -489,8 +499,9 @@ def local_bundle_adjust(
         ``T_cam_world`` of every keyframe that observes the points (local and fixed).
     fixed_kf_ids : set[int]
         Keyframes kept constant (ORB-SLAM: those that see local points but are not local).
-    point_xyz : dict[int, (3,)]
-        World positions of the local map points.
+    point_xyz : dict[int, (3,)], or a pair (ids (n,) int, xyz (n, 3))
+        World positions of the local map points. ``extra["point_rows"]`` of the result gives the
+        optimised ones as such a pair, ids ascending.
     observations : (n, 5) array-like or list of (kf_id, pt_id, u, v, level)
         Undistorted keypoint pixels and their pyramid level.
     K : (3, 3)
@@ -508,6 +519,30 @@ def local_bundle_adjust(
                           huber_delta, first_pass_iterations, robust_first=True, rel_tol=rel_tol)
 
 
+def _point_rows(point_xyz) -> tuple[np.ndarray, np.ndarray]:
+    """``point_xyz`` (a dict, or an ``(ids, xyz)`` pair) as (ids (n,) int64 ascending, xyz (n, 3) float64)."""
+    if isinstance(point_xyz, tuple):
+        ids = np.asarray(point_xyz[0], np.int64).ravel()
+        xyz = np.asarray(point_xyz[1], np.float64)
+        if xyz.shape != (len(ids), 3):
+            raise SlamError(f"point_xyz must pair {len(ids)} ids with ({len(ids)}, 3) positions, got {xyz.shape}")
+    else:
+        ids = np.fromiter((int(j) for j in point_xyz), np.int64, len(point_xyz))
+        try:
+            xyz = np.array([np.ravel(v) for v in point_xyz.values()], np.float64).reshape(len(ids), 3)
+        except ValueError:
+            bad = next(j for j, v in point_xyz.items() if np.size(v) != 3)
+            raise SlamError(f"point_xyz[{bad}] must be (3,), got {np.shape(point_xyz[bad])}") from None
+    if not np.isfinite(xyz).all():
+        bad = int(ids[np.flatnonzero(~np.isfinite(xyz).all(axis=1))[0]])
+        raise SlamError(f"point_xyz[{bad}] has non-finite values")
+    order = np.argsort(ids, kind="stable")
+    ids, xyz = ids[order], xyz[order]
+    if len(ids) > 1 and (np.diff(ids) == 0).any():
+        raise SlamError(f"point_xyz has the id {int(ids[np.flatnonzero(np.diff(ids) == 0)[0]])} twice")
+    return ids, xyz
+
+
 def _bundle_adjust(kf_poses, fixed_kf_ids, point_xyz, observations, K, iterations, chi2, scale_factor, huber_delta,
                    first_pass_iterations, robust_first, rel_tol=1e-4):
     gtsam = _gtsam()
@@ -516,35 +551,47 @@ def _bundle_adjust(kf_poses, fixed_kf_ids, point_xyz, observations, K, iteration
     t_start = time.perf_counter()
     K = _check_K(K)
     poses = {int(i): _check_T(T, f"kf_poses[{i}]") for i, T in kf_poses.items()}
-    points = {int(j): as_matrix(np.ravel(p), (3,), f"point_xyz[{j}]") for j, p in point_xyz.items()}
+    pt_ids, P0 = _point_rows(point_xyz)
     kf, pt, uv, lv = _obs_arrays(observations)
     unknown_kf = set(np.unique(kf).tolist()) - poses.keys()
-    unknown_pt = set(np.unique(pt).tolist()) - points.keys()
-    if unknown_kf or unknown_pt:
+    row = np.searchsorted(pt_ids, pt)  # observation -> row of its point in pt_ids / P
+    known = row < len(pt_ids)
+    known[known] = pt_ids[row[known]] == pt[known]
+    if unknown_kf or not known.all():
         raise SlamError(f"observations reference unknown keyframes {sorted(unknown_kf)[:5]} "
-                        f"or points {sorted(unknown_pt)[:5]}")
-    if len(kf) == 0 or not points:
-        return BAResult(poses, points, set(), False, "no observations")
+                        f"or points {sorted(set(pt[~known].tolist()))[:5]}")
+    if len(kf) == 0 or len(pt_ids) == 0:
+        return BAResult(poses, dict(zip(pt_ids.tolist(), P0)), set(), False, "no observations")
     inv_sigma = level_inv_sigma(lv, scale_factor)
-    chi_before, px_before = _obs_chi2(K, poses, points, kf, pt, uv, inv_sigma)
+    groups = _kf_groups(kf)
+    chi_before, px_before = _obs_chi2(K, poses, P0[row], groups, uv, inv_sigma)
     initial_rms = _rms(px_before, np.isfinite(chi_before))
     fixed_req = {int(i) for i in fixed_kf_ids}
 
     cal = _cal3_s2(K)
     sigmas = 1.0 / inv_sigma
     # one noise model per distinct level: the models are shared between factors
-    base_models = {s: gtsam.noiseModel.Isotropic.Sigma(2, float(s)) for s in np.unique(sigmas)}
+    levels_u, level_idx = np.unique(sigmas, return_inverse=True)
+    base_models = [gtsam.noiseModel.Isotropic.Sigma(2, float(s)) for s in levels_u]
     huber = gtsam.noiseModel.mEstimator.Huber.Create(float(huber_delta))
-    robust_models = {s: gtsam.noiseModel.Robust.Create(huber, m) for s, m in base_models.items()}
-    pin = gtsam.noiseModel.Isotropic.Sigma(6, 1e-6)
-    pt_u, pt_idx = np.unique(pt, return_inverse=True)
-    cur_poses, cur_points = dict(poses), dict(points)
+    robust_models = [gtsam.noiseModel.Robust.Create(huber, m) for m in base_models]
+    # per-observation factor arguments, built once: the factor loop below is the Python cost of a BA
+    uv_rows = list(uv)
+    pt_keys = [L(j) for j in pt_ids.tolist()]
+    obs_lkey = [pt_keys[r] for r in row.tolist()]
+    kf_keys = {i: X(i) for i in poses}
+    obs_kf = kf.tolist()
+    obs_xkey = [kf_keys[i] for i in obs_kf]
+    level_of = level_idx.tolist()
+    factor = gtsam.GenericProjectionFactorCal3_S2
+    tri_factor = gtsam.TriangulationFactorCal3_S2
+    cur_poses, cur_P = dict(poses), P0.copy()
     used_fixed: set[int] = set()
 
     def constrained(active):
         """Observations of points seen at least twice among ``active`` (a single view leaves depth free)."""
-        cnt = np.bincount(pt_idx[active], minlength=len(pt_u))
-        return active & (cnt[pt_idx] >= 2)
+        cnt = np.bincount(row[active], minlength=len(pt_ids))
+        return active & (cnt[row] >= 2)
 
     def run_pass(active, robust, iters):
         """One LM run over the observations in ``active``, from the current estimate."""
@@ -552,33 +599,36 @@ def _bundle_adjust(kf_poses, fixed_kf_ids, point_xyz, observations, K, iteration
         if not use.any():
             return
         kfs = sorted(set(kf[use].tolist()))
-        pts = pt_u[np.unique(pt_idx[use])].tolist()
+        rows = np.unique(row[use])  # ascending ids, so also the order of their L keys
         fixed = {i for i in fixed_req if i in kfs}
         for i in kfs:  # monocular gauge: 6 dof of pose + 1 of scale need two fixed keyframes
             if len(fixed) >= 2:
                 break
             fixed.add(i)
         used_fixed.update(fixed)
+        # The fixed keyframes are constants, not variables (g2o's fixed vertices in ORB-SLAM): their
+        # observations are TriangulationFactors on the point alone. Priors on pose variables would
+        # put 6 more dimensions per fixed keyframe into every landmark clique they see.
+        free = [i for i in kfs if i not in fixed]
+        cameras = {i: gtsam.PinholeCameraCal3_S2(_pose3_from_T_cam_world(cur_poses[i]), cal) for i in fixed}
         values = gtsam.Values()
-        for i in kfs:
+        for i in free:
             values.insert(X(i), _pose3_from_T_cam_world(cur_poses[i]))
-        for j in pts:
-            values.insert(L(j), cur_points[j])
+        for r in rows.tolist():
+            values.insert(pt_keys[r], cur_P[r])
         graph = gtsam.NonlinearFactorGraph()
         models = robust_models if robust else base_models
-        for o in np.flatnonzero(use):
-            graph.add(gtsam.GenericProjectionFactorCal3_S2(
-                uv[o], models[sigmas[o]], X(int(kf[o])), L(int(pt[o])), cal))
-        for i in sorted(fixed):
-            # gauge: a prior of 1e-6 (rad, m) pins each fixed keyframe; two of them fix the pose and the
-            # monocular scale. NonlinearEqualityPose3 is exact but its constrained noise model forces QR
-            # elimination, 7x slower here (benchmarks/bench_backend.py).
-            graph.add(gtsam.PriorFactorPose3(X(i), values.atPose3(X(i)), pin))
+        for o in np.flatnonzero(use).tolist():
+            cam = cameras.get(obs_kf[o])
+            if cam is None:
+                graph.add(factor(uv_rows[o], models[level_of[o]], obs_xkey[o], obs_lkey[o], cal))
+            else:
+                graph.add(tri_factor(cam, uv_rows[o], models[level_of[o]], obs_lkey[o]))
         # eliminate the landmarks first and the poses last (the Schur complement of BA): faster than COLAMD
         ordering = gtsam.Ordering()
-        for j in pts:
-            ordering.push_back(L(j))
-        for i in kfs:
+        for r in rows.tolist():
+            ordering.push_back(pt_keys[r])
+        for i in free:
             ordering.push_back(X(i))
         params = gtsam.LevenbergMarquardtParams()
         params.setMaxIterations(int(iters))
@@ -586,33 +636,34 @@ def _bundle_adjust(kf_poses, fixed_kf_ids, point_xyz, observations, K, iteration
         params.setVerbosityLM("SILENT")
         params.setOrdering(ordering)
         result = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
-        for i in kfs:
-            if i not in fixed:
-                cur_poses[i] = _T_cam_world_from_pose3(result.atPose3(X(i)))
-        for j in pts:
-            cur_points[j] = np.asarray(result.atPoint3(L(j)), dtype=np.float64)
+        for i in free:
+            cur_poses[i] = _T_cam_world_from_pose3(result.atPose3(X(i)))
+        # every Point3 of the result, in key order: the rows above
+        cur_P[rows] = gtsam.utilities.extractPoint3(result).reshape(-1, 3)
 
     active = np.isfinite(chi_before)  # points behind a camera would make the factor throw
     try:
         if first_pass_iterations > 0:
             run_pass(active, robust_first, first_pass_iterations)
-            chi_mid, _ = _obs_chi2(K, cur_poses, cur_points, kf, pt, uv, inv_sigma)
+            chi_mid, _ = _obs_chi2(K, cur_poses, cur_P[row], groups, uv, inv_sigma)
             # ORB-SLAM: drop outliers and points behind the camera, then optimise without the kernel
             active = chi_mid <= chi2
         if iterations > 0:
             run_pass(active, False, iterations)
     except RuntimeError as exc:
         log.warning("bundle adjustment failed: %s", exc)
-        return BAResult(poses, points, set(), False, f"optimisation failed: {exc}",
+        return BAResult(poses, dict(zip(pt_ids.tolist(), P0)), set(), False, f"optimisation failed: {exc}",
                         initial_rms, initial_rms, 1e3 * (time.perf_counter() - t_start))
-    chi_after, px_after = _obs_chi2(K, cur_poses, cur_points, kf, pt, uv, inv_sigma)
+    chi_after, px_after = _obs_chi2(K, cur_poses, cur_P[row], groups, uv, inv_sigma)
     # only observations of points the BA could move are judged; points seen once are left as they were
     judged = constrained(np.ones(len(kf), bool))
     bad = judged & (chi_after > chi2)
-    outliers = {(int(kf[o]), int(pt[o])) for o in np.flatnonzero(bad)}
+    outliers = set(zip(kf[bad].tolist(), pt[bad].tolist()))
     dt = 1e3 * (time.perf_counter() - t_start)
-    return BAResult(cur_poses, cur_points, outliers, True, "ok", initial_rms, _rms(px_after, judged & ~bad), dt,
-                    {"fixed_kf_ids": used_fixed, "n_factors": int(constrained(np.isfinite(chi_before)).sum())})
+    return BAResult(cur_poses, dict(zip(pt_ids.tolist(), cur_P)), outliers, True, "ok", initial_rms,
+                    _rms(px_after, judged & ~bad), dt,
+                    {"fixed_kf_ids": used_fixed, "n_factors": int(constrained(np.isfinite(chi_before)).sum()),
+                     "point_rows": (pt_ids, cur_P)})
 
 
 def global_bundle_adjust(kf_poses: dict, point_xyz: dict, observations: list, K, fixed_kf_ids=None,

@@ -173,6 +173,39 @@ def test_local_ba_rejects_unknown_ids_and_handles_empty():
     assert not r and r.reason == "no observations"
 
 
+def test_local_ba_takes_point_arrays_as_the_dict():
+    poses, P, pert, pts, obs, _ = ba_scene(np.random.default_rng(14), nk=4, n=120, pix_noise=0.5)
+    ids = np.array(sorted(pts, reverse=True))  # any order: the result comes back sorted by id
+    r_dict = local_bundle_adjust(pert, {0, 1}, pts, obs, K)
+    r_rows = local_bundle_adjust(pert, {0, 1}, (ids, np.array([pts[j] for j in ids])), obs, K)
+    out_ids, out_xyz = r_rows.extra["point_rows"]
+    assert list(out_ids) == sorted(pts)
+    for j, X in zip(out_ids.tolist(), out_xyz):
+        np.testing.assert_array_equal(X, r_dict.point_xyz[j])
+        np.testing.assert_array_equal(r_rows.point_xyz[j], r_dict.point_xyz[j])
+    for i in pert:
+        np.testing.assert_array_equal(r_rows.kf_poses[i], r_dict.kf_poses[i])
+
+
+@pytest.mark.parametrize("bad, match", [
+    ("nan", r"point_xyz\[7\] has non-finite"),
+    ("shape", r"point_xyz\[7\] must be \(3,\)"),
+    ("duplicate", "the id 7 twice"),
+])
+def test_local_ba_names_the_bad_point(bad, match):
+    poses, P, pert, pts, obs, _ = ba_scene(np.random.default_rng(15), nk=3, n=20)
+    if bad == "nan":
+        pts[7] = np.array([np.nan, 0.0, 5.0])
+    elif bad == "shape":
+        pts[7] = np.zeros(2)
+    with pytest.raises(GeoexploreError, match=match):
+        if bad == "duplicate":
+            ids = np.array(list(pts) + [7])
+            local_bundle_adjust(pert, {0, 1}, (ids, np.array([pts[j] for j in ids])), obs, K)
+        else:
+            local_bundle_adjust(pert, {0, 1}, pts, obs, K)
+
+
 @pytest.mark.parametrize("solver", ["numba", "gtsam"])
 def test_optimize_pose_skips_rounds_that_would_repeat(monkeypatch, solver):
     """A round with the previous round's kernel and inliers is skipped, and the pose is that of running it."""
