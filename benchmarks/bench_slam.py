@@ -41,15 +41,18 @@ BA_MODES = {  # --ba: where local BA runs and when it lands (docs/slam.md, Concu
     "inline": {"ba_worker": False},  # the same run, solved in the tracking process
     "sync": {"ba_worker": False, "ba_lag_frames": 0},  # applied at once: the tracker waits (session 3)
     "worker-every2": {"ba_worker": True, "ba_every": 2},  # BA on every second keyframe (default until session 6)
+    # applied 4 frames later, with urgent keyframes while it runs (session 7's A/B, docs/slam.md)
+    "worker-lag4": {"ba_worker": True, "ba_lag_frames": 4, "busy_kf_ratio": 0.7},
 }
 MAPPING_KEYS = ("ba_lag_frames", "ba_every")  # the BA_MODES entries that belong to MappingConfig
+TRACKING_KEYS = ("busy_kf_ratio",)  # and those of TrackingConfig
 
 
 def run_geoexplore(seq, images, downscale, extractor, seed, ba="worker"):
     import cv2
 
     from geoexplore.eval.ape import ape
-    from geoexplore.slam.config import MappingConfig, OrbConfig, SlamConfig
+    from geoexplore.slam.config import MappingConfig, OrbConfig, SlamConfig, TrackingConfig
     from geoexplore.slam.system import Slam
 
     cam = seq.camera if downscale == 1.0 else seq.camera.scaled(downscale)
@@ -57,7 +60,9 @@ def run_geoexplore(seq, images, downscale, extractor, seed, ba="worker"):
         images = [cv2.resize(im, (cam.width, cam.height), interpolation=cv2.INTER_AREA) for im in images]
     mode = dict(BA_MODES[ba])
     mapping = MappingConfig(**{k: mode.pop(k) for k in MAPPING_KEYS if k in mode})
-    slam = Slam(cam, SlamConfig(orb=OrbConfig(method=extractor), mapping=mapping, seed=seed, **mode))
+    tracking = TrackingConfig(**{k: mode.pop(k) for k in TRACKING_KEYS if k in mode})
+    slam = Slam(cam, SlamConfig(orb=OrbConfig(method=extractor), mapping=mapping, tracking=tracking, seed=seed,
+                                **mode))
     t_init = None
     n_after = 0
     states = []

@@ -102,6 +102,12 @@ class TrackingConfig:
     min_frames_between_kf : int
         No keyframe sooner than this. ORB-SLAM uses 0 but inserts only while local mapping is idle,
         which at camera rate spaces keyframes by a few frames; 3 reproduces that here.
+    busy_kf_ratio : float
+        While a local BA is in flight, a keyframe is still inserted (the BA is waited for) when the
+        frame tracks fewer than ``busy_kf_ratio`` of the reference keyframe's points: the map is
+        running out under a fast camera. ORB-SLAM instead aborts the BA at once, which depends on
+        the clock. 0 (the default) never overrides the wait; with ``MappingConfig.ba_lag_frames`` 4,
+        0.7 keeps fast flight tracked (session 7, docs/slam.md).
     local_keyframes : int
         At most this many keyframes in the local map (80 in ORB-SLAM; smaller keeps Python fast).
     pose_rounds : int
@@ -124,6 +130,7 @@ class TrackingConfig:
     kf_ratio: float = 0.9
     max_frames_between_kf: int = 20
     min_frames_between_kf: int = 3
+    busy_kf_ratio: float = 0.0
     local_keyframes: int = 20
     pose_rounds: int = 4
     chi2: float = 5.991
@@ -185,14 +192,15 @@ class MappingConfig:
         Let tracking go on while local BA runs, as ORB-SLAM's local-mapping thread does: a BA
         submitted at a keyframe is applied before the frame ``ba_lag_frames`` later is tracked
         (or earlier, at a forced keyframe, a loop, a merge, a save or the end), and until then
-        tracking inserts no keyframe but a forced one (ORB-SLAM's "local mapping busy"). The
-        point is fixed by frame count, not the clock, so a run stays reproducible;
-        ``SlamConfig.ba_worker`` runs the BA on the other core meanwhile. 0 applies each BA at
-        once. 3 by measurement (docs/slam.md): against 0, 20 % more FPS on the room orbit and
-        testworld and 13 % less wall time in the exploration loop, but 5-25 % fewer FPS on the maze
-        and the noisy room orbit, whose keyframes come every 3-4 frames; testworld still tracks every
-        frame. 2 and 4 lost 24 and 8 testworld frames, and 6 lets too few keyframes through (maze
-        ATE 2.4 cm).
+        tracking inserts no keyframe but a forced or an urgent one (ORB-SLAM's "local mapping
+        busy"; ``TrackingConfig.busy_kf_ratio``). The point is fixed by frame count, not the
+        clock, so a run stays reproducible; ``SlamConfig.ba_worker`` runs the BA on the other core
+        meanwhile. 0 applies each BA at once. 3 by measurement (docs/slam.md): against 0, 20 % more
+        FPS on the room orbit and testworld and 13 % less wall time in the exploration loop. Session
+        7 measured 4 (with ``TrackingConfig.busy_kf_ratio`` 0.7): 34 % more FPS on the maze, whose BA
+        (~55 ms) outlasts the two frames lag 3 lets it overlap, and ATE within 2x of ORB-SLAM3 on 42
+        of the study's 52 sequences (seeds 0-2) against 40, but the fast blurred room figure 8 lost
+        its scale on 2 of 3 seeds (170-190 cm; lag 3: 1.7-3.4 cm on all three), so 3 stays.
     """
 
     covisibility_min_shared: int = 15
@@ -221,10 +229,9 @@ class SlamConfig:
     Attributes
     ----------
     seed : int
-        Passed to ``cv2.setRNGSeed`` before every RANSAC; a seeded run is reproducible. OpenCV's
-        RANSAC estimators (``findHomography``, ``findEssentialMat``, ``solvePnPRansac``) draw from
-        their own fixed-seed generator, so today seeds 0, 1 and 2 give identical runs (all 54
-        sequences of docs/slam_study_full.md): repeated runs measure the machine, not the seed.
+        Seeds every RANSAC: OpenCV's (homography, essential matrix, PnP) through the order of their
+        input (:mod:`geoexplore.slam.seeding`), the Sim(3) solver's through its generator. The same
+        seed gives the same run; another seed, another run.
     local_ba : bool
         Run GTSAM local bundle adjustment on each new keyframe.
     loop_closing : bool

@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from geoexplore.slam.config import InitConfig
+from geoexplore.slam.seeding import ransac_order
 
 log = logging.getLogger(__name__)
 
@@ -239,7 +240,8 @@ def reconstruct_two_view(uv1, uv2, K, config: InitConfig | None = None, seed: in
     K : (3, 3)
     config : InitConfig
     seed : int
-        Seeds OpenCV's RANSAC (``cv2.setRNGSeed``) so a run is reproducible.
+        Orders the matches the RANSACs see (:mod:`geoexplore.slam.seeding`): a run is reproducible,
+        and another seed draws other samples.
 
     Returns
     -------
@@ -259,9 +261,11 @@ def reconstruct_two_view(uv1, uv2, K, config: InitConfig | None = None, seed: in
     if flow < config.min_median_flow_px:
         return TwoViewResult(False, f"median keypoint motion {flow:.2f} px: camera static")
     sigma = config.sigma
-    cv2.setRNGSeed(int(seed))
+    # the RANSACs see the matches in a seeded order (seeding.py); the scores below use the given order
+    order = ransac_order(n, seed)
+    r1, r2 = uv1[order], uv2[order]
     try:
-        H, _ = cv2.findHomography(uv1, uv2, cv2.RANSAC, float(np.sqrt(CHI2_2DOF) * sigma),
+        H, _ = cv2.findHomography(r1, r2, cv2.RANSAC, float(np.sqrt(CHI2_2DOF) * sigma),
                                   maxIters=config.ransac_iterations * 10, confidence=0.999)
     except cv2.error as exc:
         log.debug("homography RANSAC failed: %s", exc)
@@ -272,14 +276,14 @@ def reconstruct_two_view(uv1, uv2, K, config: InitConfig | None = None, seed: in
     F = None
     thr = float(np.sqrt(CHI2_1DOF) * sigma)
     try:
-        E, _ = cv2.findEssentialMat(uv1, uv2, K, cv2.RANSAC, 0.999, thr, maxIters=config.ransac_iterations * 5)
+        E, _ = cv2.findEssentialMat(r1, r2, K, cv2.RANSAC, 0.999, thr, maxIters=config.ransac_iterations * 5)
     except cv2.error as exc:
         # OpenCV's RANSAC 5-point solver asserts on some inputs whatever the seed (solvePoly's leading
         # coefficient ~0; seen on a testworld lawnmower frame pair). USAC's 5-point path (deterministic,
         # its own fixed seed) does not: use it for that pair.
         log.debug("essential-matrix RANSAC failed (%s); trying USAC", exc)
         try:
-            E, _ = cv2.findEssentialMat(uv1, uv2, K, cv2.USAC_DEFAULT, 0.999, thr,
+            E, _ = cv2.findEssentialMat(r1, r2, K, cv2.USAC_DEFAULT, 0.999, thr,
                                         maxIters=config.ransac_iterations * 5)
         except cv2.error as exc2:
             log.debug("essential-matrix USAC failed too (%s)", exc2)

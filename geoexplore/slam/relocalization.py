@@ -26,6 +26,7 @@ import numpy as np
 
 from geoexplore.slam import backend
 from geoexplore.slam.bow import KeyframeDatabase, match_by_bow
+from geoexplore.slam.seeding import ransac_order
 
 log = logging.getLogger(__name__)
 
@@ -126,7 +127,7 @@ def relocalize(features, map_, database: KeyframeDatabase, K, seed: int = 0, min
         Holds the map's keyframes (with feature vectors, see :meth:`KeyframeDatabase.add_descriptors`).
     K : (3, 3)
     seed : int
-        Seeds OpenCV's RANSAC (``cv2.setRNGSeed``) so a run is reproducible.
+        Orders the matches the PnP RANSAC sees (:mod:`geoexplore.slam.seeding`).
     min_inliers : int
         Acceptance threshold (ORB-SLAM: 50).
     max_candidates : int
@@ -165,8 +166,8 @@ def relocalize(features, map_, database: KeyframeDatabase, K, seed: int = 0, min
             continue
         pid = pids[i_kf]
         xyz = np.array([map_.points[p].xyz for p in pid.tolist()])
-        cv2.setRNGSeed(int(seed))
-        ok, rvec, tvec, inl = cv2.solvePnPRansac(xyz, features.uv_un[i_fr].astype(np.float64), K, None,
+        order = ransac_order(len(xyz), seed)
+        ok, rvec, tvec, inl = cv2.solvePnPRansac(xyz[order], features.uv_un[i_fr][order].astype(np.float64), K, None,
                                                  iterationsCount=300, reprojectionError=pnp_reproj_px,
                                                  confidence=0.99, flags=cv2.SOLVEPNP_EPNP)
         if not ok or inl is None or len(inl) < 10:

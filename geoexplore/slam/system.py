@@ -237,27 +237,28 @@ class Slam:
         """The back end's loop closer (BoW place recognition, Sim(3), pose graph) for map ``m``, or None."""
         try:
             from geoexplore.slam.bow import Vocabulary
-            from geoexplore.slam.loop_closing import LoopCloser
+            from geoexplore.slam.loop_closing import LoopCloser, LoopConfig
         except ImportError as exc:  # the back end is optional for tracking
             log.warning("loop closing unavailable: %s", exc)
             return None
         if getattr(self, "_vocabulary", None) is None:
             self._vocabulary = Vocabulary.load()
-        lc = LoopCloser(m, self.K, vocabulary=self._vocabulary, parent_of=lambda k: self._kf_parent.get(k))
+        lc = LoopCloser(m, self.K, LoopConfig(seed=self.config.seed), vocabulary=self._vocabulary,
+                        parent_of=lambda k: self._kf_parent.get(k))
         lc.settle_map = self.sync  # a loop is corrected on the map with its last BA applied
         return lc
 
     def _make_atlas(self):
         """ORB-SLAM3's Atlas for the retired maps (needs the BoW vocabulary), or None."""
         try:
-            from geoexplore.slam.atlas import Atlas
+            from geoexplore.slam.atlas import Atlas, AtlasConfig
             from geoexplore.slam.bow import Vocabulary
         except ImportError as exc:
             log.warning("map merging unavailable: %s", exc)
             return None
         if getattr(self, "_vocabulary", None) is None:
             self._vocabulary = Vocabulary.load()
-        return Atlas(self.K, self._vocabulary)
+        return Atlas(self.K, self._vocabulary, AtlasConfig(seed=self.config.seed))
 
     def _try_merge(self, kf, frame, timer) -> bool:
         """Merge the active map with a retired one that sees the same place as keyframe ``kf``."""

@@ -18,6 +18,7 @@ from geoexplore.slam.config import TrackingConfig
 from geoexplore.slam.map import Keyframe, Map
 from geoexplore.slam.matching import TH_HIGH, TH_LOW, match_masked, rotation_consistent, search_by_projection
 from geoexplore.slam.orb import OrbFeatures
+from geoexplore.slam.seeding import ransac_order
 
 log = logging.getLogger(__name__)
 
@@ -341,14 +342,15 @@ def need_new_keyframe(frame: Frame, ref: Keyframe, map_: Map, n_inliers: int, fr
     points (seen by >= 2 or 3 keyframes) while still tracking more than ``min_inliers_kf``;
     ``max_frames_between_kf`` forces one, ``min_frames_between_kf`` limits the rate
     unless ``mapping_busy`` (ORB-SLAM: local mapping is not idle; here, a deferred local BA has
-    not landed yet).
+    not landed yet) and the frame still tracks ``busy_kf_ratio`` of the reference's points.
     """
     if ref is None:
         return False
     n_min_obs = 3 if len(map_.keyframes) > 2 else 2
     n_ref = ref.n_tracked(map_, n_min_obs)
     c1a = frames_since_kf >= cfg.max_frames_between_kf
-    c1b = frames_since_kf >= cfg.min_frames_between_kf and not mapping_busy
+    urgent = n_inliers < cfg.busy_kf_ratio * n_ref
+    c1b = frames_since_kf >= cfg.min_frames_between_kf and (not mapping_busy or urgent)
     c2 = (n_inliers < cfg.kf_ratio * n_ref) and n_inliers > cfg.min_inliers_kf
     return bool((c1a or c1b) and c2)
 
@@ -377,8 +379,8 @@ def relocalize(frame: Frame, candidates: list, map_: Map, K, cfg: TrackingConfig
             continue
         pids = kf.point_ids[kidx][i_kf]
         xyz = np.array([map_.points[p].xyz for p in pids.tolist()])
-        cv2.setRNGSeed(int(seed))
-        ok, rvec, tvec, inl = cv2.solvePnPRansac(xyz, f.uv_un[i_fr], K, None, iterationsCount=300,
+        order = ransac_order(len(xyz), seed)  # the seed reaches OpenCV's RANSAC only this way
+        ok, rvec, tvec, inl = cv2.solvePnPRansac(xyz[order], f.uv_un[i_fr][order], K, None, iterationsCount=300,
                                                  reprojectionError=5.991 ** 0.5 * 2, confidence=0.99,
                                                  flags=cv2.SOLVEPNP_EPNP)
         if not ok or inl is None or len(inl) < 10:

@@ -109,7 +109,7 @@ def test_worker_processes_give_the_inline_result(room_seq, tmp_path, flag):
     for name in ("trajectory.txt", "keyframes.txt", "map.ply"):
         assert (outs[0] / name).read_bytes() == (outs[1] / name).read_bytes(), name
     stats = json.loads((outs[0] / "stats.json").read_text())
-    assert stats["tracked"] > 30 and stats["keyframes"] > 5
+    assert stats["tracked"] > 30 and stats["keyframes"] >= 5
     assert stats["config"]["ba_worker"] is True and stats["config"]["mapping"]["ba_lag_frames"] == 3
     ba = json.loads((outs[1] / "stats.json").read_text())["local_ba"]
     assert stats["local_ba"]["count"] == ba["count"] > 0

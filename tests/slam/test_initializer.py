@@ -83,6 +83,18 @@ def test_seeded_result_is_reproducible():
     assert np.array_equal(a.T_c2_c1, b.T_c2_c1) and np.array_equal(a.good, b.good)
 
 
+def test_another_seed_draws_other_ransac_samples():
+    """The seed reaches OpenCV's RANSACs (through the order of the matches): other seeds, other fits."""
+    scene = make_scene(800, 2, "orbit", step=0.25, seed=4)
+    ua, ub, _ = _pairs(scene, noise=1.0)
+    T_true = scene.T_cam_world(1) @ scene.poses[0]
+    fits = [reconstruct_two_view(ua, ub, scene.camera.K, seed=s) for s in range(3)]
+    assert all(fits)
+    assert len({r.T_c2_c1.tobytes() for r in fits}) > 1
+    for r in fits:  # each is a good fit all the same (1 px noise)
+        assert np.degrees(rotation_angle(r.T_c2_c1[:3, :3].T @ T_true[:3, :3])) < 1.0
+
+
 def test_tum_consecutive_relative_rotation(shared_data):
     """Real fr3/office frames (~1 s apart): two-view rotation within 2 degrees of ground truth."""
     cv2 = pytest.importorskip("cv2")

@@ -63,7 +63,15 @@ def test_sim3_solver_recovers_random_similarities(s, rv, t, seed):
     S12 = Sim3(s, Rotation.from_rotvec(rv).as_matrix(), np.array(t))
     P1, P2, uv1, uv2, lv, out = scene(rng, S12, n=80, outlier_frac=0.25, noise_px=0.0)
     res = estimate_sim3(P1, P2, uv1, uv2, lv, lv, K, rng=rng)
-    check(res, S12, tol_s=1e-6, tol_deg=1e-4, tol_t=1e-6)
+    if not res.inlier_mask[out].any():
+        check(res, S12, tol_s=1e-6, tol_deg=1e-4, tol_t=1e-6)  # noise-free: exact on a clean inlier set
+    else:
+        # A wrong association can reproject within the chi-square bound in both images (seed 256 of
+        # hypothesis: 1.2 m off in 3-D, along both rays), and ORB-SLAM's test, which this is, cannot tell.
+        # Then the refit on the inliers is off by its weight: still close, and still every true inlier.
+        assert res.inlier_mask[out].sum() <= 0.1 * out.sum() + 1
+        check(res, S12, tol_s=1e-2, tol_deg=0.5, tol_t=1e-2)
+    assert res.inlier_mask[~out].all()
 
 
 def test_sim3_solver_fails_cleanly():

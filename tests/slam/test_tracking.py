@@ -113,6 +113,27 @@ def test_keyframe_decision(world):
     assert not need_new_keyframe(fr, kfs[1], m, int(0.5 * n_ref), 0, cfg)  # rate rule
 
 
+
+def test_keyframe_while_local_ba_is_in_flight(world):
+    """A BA in flight holds keyframes back, unless the frame tracks less than busy_kf_ratio of the reference."""
+    from dataclasses import replace
+
+    scene, m, kfs, obs, last = world
+    fr = Frame(2.0, obs[2][0])
+    n_ref = kfs[1].n_tracked(m, 2)
+    strict = replace(TrackingConfig(), busy_kf_ratio=0.0)
+    urgent = replace(TrackingConfig(), busy_kf_ratio=0.7)
+    assert not need_new_keyframe(fr, kfs[1], m, int(0.5 * n_ref), 5, strict, mapping_busy=True)
+    assert need_new_keyframe(fr, kfs[1], m, int(0.5 * n_ref), 5, urgent, mapping_busy=True)
+    # tracking 80 % wants a keyframe (< 90 %) but is not urgent: it waits for the BA
+    assert not need_new_keyframe(fr, kfs[1], m, int(0.8 * n_ref), 5, urgent, mapping_busy=True)
+    assert need_new_keyframe(fr, kfs[1], m, int(0.8 * n_ref), 5, urgent, mapping_busy=False)
+    # the rate rule still holds
+    assert not need_new_keyframe(fr, kfs[1], m, int(0.5 * n_ref), 0, urgent, mapping_busy=True)
+    # max_frames_between_kf forces one whatever the BA
+    assert need_new_keyframe(fr, kfs[1], m, int(0.8 * n_ref), strict.max_frames_between_kf, strict,
+                             mapping_busy=True)
+
 def test_gather_points_equals_map_point_arrays(world):
     """The staged gather used by the projection searches returns the map's own arrays."""
     from geoexplore.slam.tracking import gather_points
