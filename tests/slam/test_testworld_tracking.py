@@ -28,9 +28,9 @@ def testworld_sequence(tmp_path_factory):
     return out
 
 
-REASON = ("testworld V1_01, velocity heading capped at 45 deg/s, slow forward flight (issue 4): 86 % tracked after "
-          "init since local BA runs on every keyframe (100 % on every second), ATE 17 % of the path (3.6 %), cloud "
-          "median 4.2 m (2.6 m): scale drift at low parallax; far points")
+REASON = ("testworld V1_01, velocity heading capped at 45 deg/s, slow forward flight (issue 4): on the study grid's "
+          "copy of this flight, seed 0, 96 % tracked after init (session 6: 86 %), ATE 2.3 % of the path (17 %), "
+          "cloud median 1.2 m (4.2 m): scale drift at low parallax; far points")
 
 
 @pytest.mark.xfail(strict=True, raises=AssertionError, reason=REASON)
