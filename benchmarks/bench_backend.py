@@ -147,27 +147,23 @@ def ba_variant(pert, pts, obs, variant, iters=10):
     huber = gtsam.noiseModel.mEstimator.Huber.Create(backend.HUBER_2DOF)
     models = {lv: gtsam.noiseModel.Robust.Create(huber, gtsam.noiseModel.Isotropic.Sigma(2, 1.2**lv))
               for lv in range(8)}
+    fixed = (0, 1)
+    # "constants": the fixed keyframes as constant cameras, with no pose variable and no gauge prior
+    cams = ({i: gtsam.PinholeCameraCal3_S2(gtsam.Pose3(invert(pert[i])), cal) for i in fixed}
+            if variant == "constants" else {})
     g = gtsam.NonlinearFactorGraph()
     v = gtsam.Values()
     for i, T in pert.items():
-        v.insert(X(i), gtsam.Pose3(invert(T)))
+        if i not in cams:
+            v.insert(X(i), gtsam.Pose3(invert(T)))
     for j, p in pts.items():
         v.insert(L(j), p)
-    fixed = (0, 1)
-    cams = {i: gtsam.PinholeCameraCal3_S2(gtsam.Pose3(invert(pert[i])), cal) for i in fixed}
     for i, j, u, vv, lv in obs:
-        if variant == "constants" and i in cams:  # a fixed keyframe as a constant camera (no pose variable)
+        if i in cams:
             g.add(gtsam.TriangulationFactorCal3_S2(cams[i], np.array([u, vv]), models[lv], L(j)))
         else:
             g.add(gtsam.GenericProjectionFactorCal3_S2(np.array([u, vv]), models[lv], X(i), L(j), cal))
-    if variant == "constants":
-        v = gtsam.Values()
-        for i, T in pert.items():
-            if i not in fixed:
-                v.insert(X(i), gtsam.Pose3(invert(T)))
-        for j, p in pts.items():
-            v.insert(L(j), p)
-    for i in fixed if variant != "constants" else ():
+    for i in fixed if not cams else ():
         if variant == "equality":
             g.add(gtsam.NonlinearEqualityPose3(X(i), v.atPose3(X(i))))
         else:
@@ -190,7 +186,7 @@ def ba_variant(pert, pts, obs, variant, iters=10):
         for j in pts:
             o.push_back(L(j))
         for i in pert:
-            if variant != "constants" or i not in fixed:
+            if i not in cams:
                 o.push_back(X(i))
         p.setOrdering(o)
     r = gtsam.LevenbergMarquardtOptimizer(g, v, p).optimize()
