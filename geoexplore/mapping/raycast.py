@@ -828,17 +828,23 @@ def free_bits(bkeys, nblk, blocks, kmin, kmax, nb):
         bx = (bkey % nbx) << 3
         by = ((bkey // nbx) % nby) << 3
         bz = (bkey // (nbx * nby)) << 3
-        for lidx in range(BLOCK_VOXELS):
-            v = blocks[b, lidx]
-            if v == UNKNOWN or v > 0:
-                continue
-            rx = bx + (lidx & 7)
-            ry = by + ((lidx >> 3) & 7)
-            rz = bz + (lidx >> 6)
-            if rx >= nx or ry >= ny or rz >= nz:
-                continue
-            lin = rx + nx * (ry + ny * rz)
-            bits[lin >> 3] |= np.uint8(1 << (lin & 7))
+        wx = min(8, nx - bx)  # the block's voxels inside the domain along x
+        for lz in range(min(8, nz - bz)):
+            for ly in range(min(8, ny - by)):
+                # one x row of the block is 8 consecutive bits: gather them, then write one or two bytes
+                row = 8 * ly + 64 * lz
+                byte = 0
+                for lx in range(wx):
+                    v = blocks[b, row + lx]
+                    if v != UNKNOWN and v <= 0:
+                        byte |= 1 << lx
+                if byte == 0:
+                    continue
+                lin = bx + nx * (by + ly + ny * (bz + lz))
+                sh = lin & 7
+                bits[lin >> 3] |= np.uint8((byte << sh) & 0xFF)
+                if sh and byte >> (8 - sh):
+                    bits[(lin >> 3) + 1] |= np.uint8(byte >> (8 - sh))
     return bits
 
 
@@ -922,36 +928,3 @@ def _blocked_near_target(ox, oy, oz, tx, ty, tz, res, inv_res, k0, k1, k2, R0, R
         if not (bits[lin >> 3] >> (lin & 7)) & 1:
             return True
     return False
-
-
-@njit(cache=True)
-def view_gains_bits(cand, yaw, t_lo, t_hi, targets, R_bc, t_bc, intr, max_range, res, inv_res, kmin, kmax, bits):
-    """:func:`view_gains` on a :func:`free_bits` set: the same tests, the same counts, ~2x faster.
-
-    Worth it when many walks share one map: the bit set costs one pass over the
-    allocated blocks, each walk step then one byte read. Before the exact walk a
-    sight line is sampled backwards from its target (``_blocked_near_target``):
-    most lines that fail are blocked a few voxels before their target, so the
-    forward walk (about 10 ns a step here, a serial dependency chain) is skipped
-    for them; the samples are independent of each other and cheaper.
-    """
-    nc = cand.shape[0]
-    out = np.zeros(nc, np.int64)
-    r2max = max_range * max_range
-    k0, k1, k2 = kmin[0], kmin[1], kmin[2]
-    R0, R1, R2 = kmax[0] - k0, kmax[1] - k1, kmax[2] - k2
-    rwc = np.empty((3, 3))
-    for i in range(nc):
-        ox, oy, oz = camera_at(cand[i, 0], cand[i, 1], cand[i, 2], yaw[i], R_bc, t_bc, rwc)
-        g = 0
-        for j in range(t_lo[i], t_hi[i]):
-            if not in_view(targets[j, 0] - ox, targets[j, 1] - oy, targets[j, 2] - oz, rwc, r2max, 1e-9, intr, 0.0):
-                continue
-            if _blocked_near_target(ox, oy, oz, targets[j, 0], targets[j, 1], targets[j, 2], res, inv_res, k0, k1,
-                                    k2, R0, R1, R2, bits, 12):
-                continue
-            if line_of_sight_bits(ox, oy, oz, targets[j, 0], targets[j, 1], targets[j, 2], res, inv_res, k0, k1, k2,
-                                  R0, R1, R2, bits):
-                g += 1
-        out[i] = g
-    return out

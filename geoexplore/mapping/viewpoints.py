@@ -42,6 +42,20 @@ class Viewpoint:
         object.__setattr__(self, "yaw", float(self.yaw))
         object.__setattr__(self, "gain", int(self.gain))
 
+    @classmethod
+    def _many(cls, positions: np.ndarray, yaws, gains) -> tuple:
+        """Viewpoints from (k, 3) float64 positions (copied once, read-only), without a copy per row."""
+        P = np.array(positions, dtype=np.float64).reshape(-1, 3)
+        P.flags.writeable = False
+        out = []
+        for p, yaw, gain in zip(P, yaws, gains):
+            v = object.__new__(cls)
+            object.__setattr__(v, "position", p)
+            object.__setattr__(v, "yaw", float(yaw))
+            object.__setattr__(v, "gain", int(gain))
+            out.append(v)
+        return tuple(out)
+
     def T_world_body(self) -> np.ndarray:
         """(4, 4) pose with zero roll and pitch."""
         c, s = np.cos(self.yaw), np.sin(self.yaw)
@@ -212,5 +226,5 @@ def viewpoints_for_clusters(view, keys_list, config: ViewpointConfig | None = No
     ends = np.searchsorted(own_sorted, np.arange(live.size), side="right")
     for j, ci in enumerate(live.tolist()):
         sel = order[starts[j]:min(ends[j], starts[j] + cfg.max_viewpoints)]
-        out[ci] = tuple(Viewpoint(cand[i], float(yaw[i]), int(gain[i])) for i in sel)
+        out[ci] = Viewpoint._many(cand[sel], yaw[sel], gain[sel])
     return out

@@ -567,6 +567,7 @@ class GainPlanner(FrontierPlanner):
         from geoexplore.geometry.transforms import T_BODY_CAM
         from geoexplore.mapping import frontier_kernels as fk
         from geoexplore.mapping import raycast as rc
+        from geoexplore.mapping.gain_cells import bin_targets_xy, view_gains_cells
 
         view = snapshot.map
         keys = [np.asarray(f.keys, dtype=np.int64).reshape(-1, 3) for f in snapshot.frontiers]
@@ -601,21 +602,23 @@ class GainPlanner(FrontierPlanner):
         cam = self.config.camera or ARDRONE_FRONT
         Tbc = T_BODY_CAM
         intr = np.array([cam.fx, cam.fy, cam.cx, cam.cy, cam.width, cam.height], dtype=np.float64)
-        n = len(cands)
-        lo_t, hi_t = np.zeros(n, dtype=np.int64), np.full(n, len(P), dtype=np.int64)
         rng_m = self.config.view_range
         if rng_m is None:  # the viewpoint layer's range in the built-in worlds: 5 m indoors, 10 m in a 60 m Ω
             rng_m = float(np.clip(0.25 * max(snapshot.omega.size[0], snapshot.omega.size[1]), 5.0, 10.0))
-        args = (np.ascontiguousarray(cands.position, dtype=np.float64),
-                np.ascontiguousarray(cands.yaw, dtype=np.float64), lo_t, hi_t, P,
-                np.ascontiguousarray(Tbc[:3, :3]), np.ascontiguousarray(Tbc[:3, 3]), intr, float(rng_m), res,
+        pos = np.ascontiguousarray(cands.position, dtype=np.float64)
+        yaw = np.ascontiguousarray(cands.yaw, dtype=np.float64)
+        tail = (np.ascontiguousarray(Tbc[:3, :3]), np.ascontiguousarray(Tbc[:3, 3]), intr, float(rng_m), res,
                 1.0 / res, view._kmin, view._kmax)
         if small:
-            # one bit per voxel of the domain: every walk step is a byte read instead of a block hash
+            # one bit per voxel of the domain: every walk step is a byte read instead of a block hash;
+            # the targets in xy columns of a fifth of the range: each viewpoint visits those it can see
             bits = rc.free_bits(view._bkeys, view._nblk, view._blocks, view._kmin, view._kmax, view._nb)
-            g = rc.view_gains_bits(*args, bits)
+            cell = max(4.0 * res, 0.2 * float(rng_m))
+            g = view_gains_cells(pos, yaw, *bin_targets_xy(P, cell), cell, *tail, bits)
         else:
-            g = rc.view_gains(*args, view._nb, view._tkeys, view._tvals, view._blocks)
+            n = len(cands)
+            g = rc.view_gains(pos, yaw, np.zeros(n, dtype=np.int64), np.full(n, len(P), dtype=np.int64), P, *tail,
+                              view._nb, view._tkeys, view._tvals, view._blocks)
         return g.astype(np.float64) * (total / len(P))
 
     def tour(self, snapshot: PlannerSnapshot, cands: CandidateSet) -> list[list[int]]:
@@ -629,13 +632,12 @@ class GainPlanner(FrontierPlanner):
 
         cfg = self.config
         gain = cands.gain
-        # clusters in the order of their first candidate (deterministic), rows best gain first
-        _, first = np.unique(cands.frontier_id, return_index=True)
-        fids = cands.frontier_id[np.sort(first)]
-        rows = []
-        for f in fids:
-            idx = np.flatnonzero(cands.frontier_id == f)
-            rows.append(idx[np.argsort(-gain[idx], kind="stable")])
+        # clusters in the order of their first candidate (deterministic), rows best gain first (ties by row)
+        _, first, inv = np.unique(cands.frontier_id, return_index=True, return_inverse=True)
+        rank = np.empty(len(first), dtype=np.int64)
+        rank[np.argsort(first, kind="stable")] = np.arange(len(first))
+        by = np.lexsort((np.arange(len(gain)), -gain, rank[inv]))
+        rows = np.split(by, np.cumsum(np.bincount(rank[inv], minlength=len(first)))[:-1])
         best = np.array([gain[r[0]] for r in rows])
         keep = np.flatnonzero(best >= cfg.min_gain_fraction * best.max())
         rows = [rows[i] for i in keep]

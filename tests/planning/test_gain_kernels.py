@@ -190,31 +190,92 @@ def test_bit_set_walk_and_blocked_proof_agree_with_the_hash_walk(scene, seed, sn
                                                R1, R2, bits, 1000)
 
 
-def test_view_gains_bits_equals_view_gains(scene):
-    """Every frontier viewpoint of the scene, and the same turned by random yaws."""
-    view = scene.map
-    res = float(view.resolution)
-    g = GainPlanner(PolicyConfig())
+def _pitched(R_bc, deg):
+    """The camera mount turned about the camera's x axis (so the wedge cull must stay off)."""
+    a = np.radians(deg)
+    Rx = np.array([[1.0, 0.0, 0.0], [0.0, np.cos(a), -np.sin(a)], [0.0, np.sin(a), np.cos(a)]])
+    return np.ascontiguousarray(R_bc @ Rx)
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), cell=st.floats(0.05, 6.0), max_range=st.floats(0.5, 9.0),
+       pitch=st.sampled_from([0.0, 0.0, 20.0, -35.0]), grid_targets=st.booleans())
+def test_view_gains_cells_equal_view_gains(scene, seed, cell, max_range, pitch, grid_targets):
+    """Every frontier viewpoint of the scene and the same at random yaws, against targets near the
+    frontiers (or on voxel corners, where the column culls meet exact ties), any column size."""
+    from geoexplore.mapping.gain_cells import bin_targets_xy, view_gains_cells
     from geoexplore.planning.policies import FrontierPlanner
 
-    cands = FrontierPlanner.candidates(g, scene)
-    rng = np.random.default_rng(3)
+    view = scene.map
+    res = float(view.resolution)
+    cands = FrontierPlanner.candidates(GainPlanner(PolicyConfig()), scene)
+    rng = np.random.default_rng(seed)
     pos = np.ascontiguousarray(np.vstack([cands.position, cands.position]))
     yaw = np.concatenate([cands.yaw, rng.uniform(-np.pi, np.pi, len(cands))])
     fr = np.concatenate([np.asarray(f.keys) for f in scene.frontiers])
-    targets = np.ascontiguousarray((fr[rng.choice(len(fr), 2000)] + 0.5) * res + rng.normal(0, 0.03, (2000, 3)))
+    targets = (fr[rng.choice(len(fr), 1500)] + 0.5) * res
+    targets = np.floor(targets / cell) * cell if grid_targets else targets + rng.normal(0, 0.03, targets.shape)
+    targets = np.ascontiguousarray(targets)
     n = len(pos)
-    lo, hi = np.zeros(n, np.int64), np.full(n, len(targets), np.int64)
     cam = ARDRONE_FRONT
     intr = np.array([cam.fx, cam.fy, cam.cx, cam.cy, cam.width, cam.height], dtype=np.float64)
-    R_bc, t_bc = np.ascontiguousarray(T_BODY_CAM[:3, :3]), np.ascontiguousarray(T_BODY_CAM[:3, 3])
-    ref = rc.view_gains(pos, yaw, lo, hi, targets, R_bc, t_bc, intr, 5.0, res, 1.0 / res, view._kmin, view._kmax,
-                        view._nb, view._tkeys, view._tvals, view._blocks)
+    R_bc, t_bc = _pitched(T_BODY_CAM[:3, :3], pitch), np.ascontiguousarray(T_BODY_CAM[:3, 3])
+    ref = rc.view_gains(pos, yaw, np.zeros(n, np.int64), np.full(n, len(targets), np.int64), targets, R_bc, t_bc,
+                        intr, max_range, res, 1.0 / res, view._kmin, view._kmax, view._nb, view._tkeys, view._tvals,
+                        view._blocks)
     bits = rc.free_bits(view._bkeys, view._nblk, view._blocks, view._kmin, view._kmax, view._nb)
-    fast = rc.view_gains_bits(pos, yaw, lo, hi, targets, R_bc, t_bc, intr, 5.0, res, 1.0 / res, view._kmin,
-                              view._kmax, bits)
-    assert ref.sum() > 0
+    fast = view_gains_cells(pos, yaw, *bin_targets_xy(targets, cell), cell, R_bc, t_bc, intr, max_range, res,
+                            1.0 / res, view._kmin, view._kmax, bits)
     np.testing.assert_array_equal(fast, ref)
+
+
+def test_view_gains_cells_see_something_in_the_scene(scene):
+    """The equality above is not between two zero vectors: the scene's viewpoints see targets."""
+    g = GainPlanner(PolicyConfig())
+    from geoexplore.planning.policies import FrontierPlanner
+
+    gains = g.visible_gains(scene, FrontierPlanner.candidates(g, scene))
+    assert (gains > 0).mean() > 0.5
+
+
+def test_bin_targets_xy_keeps_every_target_in_its_column():
+    from geoexplore.mapping.gain_cells import bin_targets_xy
+
+    rng = np.random.default_rng(1)
+    P = rng.uniform((-3.0, 2.0, 0.0), (5.0, 4.5, 3.0), (500, 3))
+    S, start, origin, shape = bin_targets_xy(P, 0.7)
+    assert start[0] == 0 and start[-1] == len(P) and np.all(np.diff(start) >= 0)
+    np.testing.assert_array_equal(np.sort(S.view("f8,f8,f8"), axis=0), np.sort(P.view("f8,f8,f8"), axis=0))
+    for c in range(int(shape[0] * shape[1])):
+        ix, iy = c % shape[0], c // shape[0]
+        lo = origin + np.array([ix, iy]) * 0.7 - 1e-9
+        pts = S[start[c]:start[c + 1], :2]
+        assert np.all(pts >= lo) and np.all(pts <= lo + 0.7 + 2e-9)
+    with pytest.raises(ValueError, match="bin_targets_xy"):
+        bin_targets_xy(np.zeros((0, 3)), 1.0)
+
+
+@settings(max_examples=15, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), size=st.tuples(st.integers(3, 29), st.integers(3, 29), st.integers(3, 19)))
+def test_free_bits_on_domains_that_are_not_whole_blocks(seed, size):
+    """Domains of any voxel count (the bit set is built one 8-voxel block row at a time)."""
+    from geoexplore.mapping.occupancy import OccupancyMap
+
+    res = 0.1
+    hi = np.array(size, float) * res
+    m = OccupancyMap(res, ((0.0, 0.0, 0.0), tuple(hi)))
+    rng = np.random.default_rng(seed)
+    for _ in range(3):
+        o = rng.uniform(0.05, hi - 0.05)
+        m.insert_scan(rng.uniform(0.0, hi, (200, 3)), o, max_range=float(rng.uniform(0.3, 3.0)))
+    bits = rc.free_bits(m._bkeys, m._nblk, m._blocks, m._kmin, m._kmax, m._nb)
+    shape = m._kmax - m._kmin + 1
+    assert bits.shape[0] == (int(np.prod(shape)) + 7) >> 3
+    lin = np.arange(int(np.prod(shape)))
+    on = ((bits[lin >> 3] >> (lin & 7)) & 1).astype(bool)
+    keys = np.stack([lin % shape[0], (lin // shape[0]) % shape[1], lin // (shape[0] * shape[1])], axis=1) + m._kmin
+    np.testing.assert_array_equal(on, m.state_at_keys(keys) == 0)
+    assert on.sum() == m.count_free()
 
 
 @settings(max_examples=25, deadline=None)

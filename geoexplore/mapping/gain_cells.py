@@ -1,0 +1,142 @@
+"""Visible gain of many viewpoints over one target set, with the targets binned in xy cells.
+
+:func:`~geoexplore.mapping.raycast.view_gains` tests every (viewpoint, target) pair. For
+the planner's visible gain (hundreds of viewpoints, thousands of targets spread over a
+60 m Ω) most pairs are out of range or behind the camera, and the projection test was a
+third of the kernel's time. Here the targets are sorted into square xy columns once
+(:func:`bin_targets_xy`), and each viewpoint visits only the columns that cut its range
+circle and, for a level camera, its horizontal field of view; the surviving pairs get the
+same tests as before (projection, the backward blocked proof, the exact walk on the free
+bit set), so the counts are identical (``tests/planning/test_gain_kernels.py``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from geoexplore.mapping.raycast import _blocked_near_target, camera_at, in_view, line_of_sight_bits
+
+# Slack of the column culls, metres (and pixel-metres for the wedge): far above the rounding of the
+# exact tests (~1e-12 here), far below a column, so no pair the exact tests accept is ever skipped.
+_SLACK = 1e-6
+_WEDGE_SLACK = 1e-3
+
+
+def bin_targets_xy(targets: np.ndarray, cell: float):
+    """Sort targets into square xy columns of side ``cell`` metres.
+
+    Parameters
+    ----------
+    targets : (m, 3) float64
+        World points, metres (m >= 1).
+    cell : float
+        Column side, metres (> 0).
+
+    Returns
+    -------
+    sorted : (m, 3) float64
+        The targets by column (row-major in y, then x; stable within a column).
+    start : (ny * nx + 1,) int64
+        Column ``iy * nx + ix`` holds ``sorted[start[c]:start[c + 1]]``.
+    origin : (2,) float64
+        xy of the grid's lower corner, metres.
+    shape : (2,) int64
+        (nx, ny).
+    """
+    P = np.asarray(targets, dtype=np.float64).reshape(-1, 3)
+    if P.shape[0] == 0 or not cell > 0:
+        raise ValueError(f"bin_targets_xy: need targets and a positive cell, got {P.shape[0]} targets, cell {cell}")
+    origin = P[:, :2].min(axis=0)
+    shape = ((P[:, :2].max(axis=0) - origin) // cell).astype(np.int64) + 1
+    ix = np.minimum(((P[:, 0] - origin[0]) // cell).astype(np.int64), shape[0] - 1)
+    iy = np.minimum(((P[:, 1] - origin[1]) // cell).astype(np.int64), shape[1] - 1)
+    col = iy * shape[0] + ix
+    order = np.argsort(col, kind="stable")
+    start = np.searchsorted(col[order], np.arange(int(shape[0] * shape[1]) + 1)).astype(np.int64)
+    return np.ascontiguousarray(P[order]), start, origin.astype(np.float64), shape
+
+
+@njit(cache=True, inline="always")
+def _outside_wedge(xlo, ylo, cell, ox, oy, rwc, intr):
+    """True when the whole column [xlo, xlo + cell] x [ylo, ylo + cell] lies beyond the image's left
+    or right edge, for a camera whose x and z axes are horizontal (so u depends on x and y only).
+
+    A half-plane through the camera centre is convex: four corners beyond it by the slack put every
+    point of the column beyond it, where ``in_view`` fails (u < -0.5 or u > width - 0.5, with
+    the depth > 0 that both inequalities imply when multiplied out).
+    """
+    fx, cx, w = intr[0], intr[2], intr[4]
+    n_left = 0
+    n_right = 0
+    for q in range(4):
+        qx = xlo + (q & 1) * cell - ox
+        qy = ylo + (q >> 1) * cell - oy
+        pcx = rwc[0, 0] * qx + rwc[1, 0] * qy
+        pcz = rwc[0, 2] * qx + rwc[1, 2] * qy
+        if fx * pcx + (cx + 0.5) * pcz < -_WEDGE_SLACK:
+            n_left += 1
+        if fx * pcx - (w - 0.5 - cx) * pcz > _WEDGE_SLACK:
+            n_right += 1
+    return n_left == 4 or n_right == 4
+
+
+@njit(cache=True)
+def view_gains_cells(cand, yaw, targets, start, origin, shape, cell, R_bc, t_bc, intr, max_range, res, inv_res,
+                     kmin, kmax, bits):
+    """(c,) int64: for each viewpoint, the binned targets it sees (``view_gains``' count over all of them).
+
+    Parameters
+    ----------
+    cand : (c, 3) float64
+        Body positions, metres; ``yaw`` (c,) their headings, radians.
+    targets, start, origin, shape, cell
+        :func:`bin_targets_xy`'s output and its cell, metres.
+    R_bc, t_bc : (3, 3), (3,) float64
+        Camera mount; the wedge cull applies when its x and z axes are horizontal.
+    intr : (6,) float64
+        fx, fy, cx, cy, width, height.
+    max_range : float
+        Metres. ``res``, ``inv_res``, ``kmin``, ``kmax``, ``bits``: the map's voxel size and
+        domain, and :func:`~geoexplore.mapping.raycast.free_bits`.
+    """
+    nc = cand.shape[0]
+    out = np.zeros(nc, np.int64)
+    r2max = max_range * max_range
+    k0, k1, k2 = kmin[0], kmin[1], kmin[2]
+    R0, R1, R2 = kmax[0] - k0, kmax[1] - k1, kmax[2] - k2
+    nx, ny = shape[0], shape[1]
+    level = R_bc[2, 0] == 0.0 and R_bc[2, 2] == 0.0
+    rwc = np.empty((3, 3))
+    for i in range(nc):
+        ox, oy, oz = camera_at(cand[i, 0], cand[i, 1], cand[i, 2], yaw[i], R_bc, t_bc, rwc)
+        g = 0
+        iy0 = max(0, np.int64(np.floor((oy - max_range - _SLACK - origin[1]) / cell)))
+        iy1 = min(ny - 1, np.int64(np.floor((oy + max_range + _SLACK - origin[1]) / cell)))
+        for iy in range(iy0, iy1 + 1):
+            ylo = origin[1] + iy * cell
+            # the range circle's chord over this row, from the row's nearest y
+            dy = 0.0 if ylo <= oy <= ylo + cell else min(abs(ylo - oy), abs(ylo + cell - oy))
+            dy = max(0.0, dy - _SLACK)
+            h2 = r2max - dy * dy
+            if h2 < 0.0:
+                continue
+            h = np.sqrt(h2) + _SLACK
+            ix0 = max(0, np.int64(np.floor((ox - h - origin[0]) / cell)))
+            ix1 = min(nx - 1, np.int64(np.floor((ox + h - origin[0]) / cell)))
+            for ix in range(ix0, ix1 + 1):
+                c = iy * nx + ix
+                if start[c] == start[c + 1]:
+                    continue
+                if level and _outside_wedge(origin[0] + ix * cell, ylo, cell, ox, oy, rwc, intr):
+                    continue
+                for j in range(start[c], start[c + 1]):
+                    tx, ty, tz = targets[j, 0], targets[j, 1], targets[j, 2]
+                    if not in_view(tx - ox, ty - oy, tz - oz, rwc, r2max, 1e-9, intr, 0.0):
+                        continue
+                    if _blocked_near_target(ox, oy, oz, tx, ty, tz, res, inv_res, k0, k1, k2, R0, R1, R2, bits, 12):
+                        continue
+                    if line_of_sight_bits(ox, oy, oz, tx, ty, tz, res, inv_res, k0, k1, k2, R0, R1, R2, bits):
+                        g += 1
+        out[i] = g
+    return out
