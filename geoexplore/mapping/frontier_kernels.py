@@ -6,7 +6,10 @@ frontier voxel in the block) into label blocks ``lab`` (b, 64) int32, where
 ``NONE`` (-2) marks a voxel that is not a frontier, -1 a frontier voxel not yet
 labelled and a value >= 0 its component label. A lookup is two array reads
 (no hashing, neighbours mostly share a block); blocks whose last frontier voxel
-goes are recycled through the free stack ``fstack``. ``meta`` is
+goes are recycled through the free stack ``fstack``. ``fmask`` (b,) uint64 holds
+one bit per voxel of each label block, set for frontier voxels: 8 bytes a block
+instead of the labels' 256, so the component search tests neighbours in a table
+that stays in cache and reads the labels only of the voxels it visits. ``meta`` is
 ``[n_frontier_voxels, blocks ever used, free blocks on the stack]``.
 Voxels are named by their linear domain key ``lin = rx + nx (ry + ny rz)``
 (``r = k - kmin``).
@@ -38,7 +41,7 @@ def _glab(x, y, z, nbx, nby, bidx, lab):
 
 
 @njit(cache=True, inline="always")
-def _gadd(x, y, z, nbx, nby, bidx, lab, bcount, fstack, meta):
+def _gadd(x, y, z, nbx, nby, bidx, lab, fmask, bcount, fstack, meta):
     """Mark (x, y, z) a frontier voxel with label -1; the caller made sure a free block exists."""
     bk = (x >> 2) + nbx * ((y >> 2) + nby * (z >> 2))
     b = bidx[bk]
@@ -50,17 +53,21 @@ def _gadd(x, y, z, nbx, nby, bidx, lab, bcount, fstack, meta):
             b = meta[1]
             meta[1] += 1
         bidx[bk] = b
-    lab[b, (x & 3) + 4 * (y & 3) + 16 * (z & 3)] = -1
+    o = (x & 3) + 4 * (y & 3) + 16 * (z & 3)
+    lab[b, o] = -1
+    fmask[b] |= np.uint64(1) << np.uint64(o)
     bcount[b] += 1
     meta[0] += 1
 
 
 @njit(cache=True, inline="always")
-def _gdel(x, y, z, nbx, nby, bidx, lab, bcount, fstack, meta):
+def _gdel(x, y, z, nbx, nby, bidx, lab, fmask, bcount, fstack, meta):
     """Unmark the frontier voxel (x, y, z); an emptied block goes back to the free stack."""
     bk = (x >> 2) + nbx * ((y >> 2) + nby * (z >> 2))
     b = bidx[bk]
-    lab[b, (x & 3) + 4 * (y & 3) + 16 * (z & 3)] = NONE
+    o = (x & 3) + 4 * (y & 3) + 16 * (z & 3)
+    lab[b, o] = NONE
+    fmask[b] &= ~(np.uint64(1) << np.uint64(o))
     bcount[b] -= 1
     meta[0] -= 1
     if bcount[b] == 0:
@@ -88,7 +95,7 @@ def _face_step(x, y, z, j):
 
 
 @njit(cache=True)
-def grid_insert(lins, kmin, kmax, bidx, lab, bcount, fstack, meta):
+def grid_insert(lins, kmin, kmax, bidx, lab, fmask, bcount, fstack, meta):
     """Mark the voxels ``lins`` (linear keys, not yet in the grid) frontier voxels with label -1.
 
     The caller provides enough free blocks (one per distinct block of ``lins`` at most).
@@ -103,7 +110,7 @@ def grid_insert(lins, kmin, kmax, bidx, lab, bcount, fstack, meta):
         y = (q // nx) % ny
         z = q // (nx * ny)
         if _glab(x, y, z, nbx, nby, bidx, lab) == NONE:
-            _gadd(x, y, z, nbx, nby, bidx, lab, bcount, fstack, meta)
+            _gadd(x, y, z, nbx, nby, bidx, lab, fmask, bcount, fstack, meta)
 
 
 @njit(cache=True)
@@ -205,7 +212,7 @@ def frontier_test(keys, kmin, kmax, nb, tkeys, tvals, blocks):
 
 
 @njit(cache=True)
-def frontier_delta(changed, first, kmin, kmax, nb, tkeys, tvals, blocks, bidx, lab, bcount, fstack, meta):
+def frontier_delta(changed, first, kmin, kmax, nb, tkeys, tvals, blocks, bidx, lab, fmask, bcount, fstack, meta):
     """Update the label grid after the voxels ``changed[first:]`` (global keys (n, 3)) changed state.
 
     A changed voxel is re-tested. Its 6-neighbours can only *lose* frontier status
@@ -249,11 +256,11 @@ def frontier_delta(changed, first, kmin, kmax, nb, tkeys, tvals, blocks, bidx, l
         cur = _glab(rx, ry, rz, nbx, nby, bidx, lab)
         if own[i - first]:
             if cur == NONE:
-                _gadd(rx, ry, rz, nbx, nby, bidx, lab, bcount, fstack, meta)
+                _gadd(rx, ry, rz, nbx, nby, bidx, lab, fmask, bcount, fstack, meta)
                 added[na] = rx + nx * (ry + ny * rz)
                 na += 1
         elif cur != NONE:
-            _gdel(rx, ry, rz, nbx, nby, bidx, lab, bcount, fstack, meta)
+            _gdel(rx, ry, rz, nbx, nby, bidx, lab, fmask, bcount, fstack, meta)
             if cur >= 0:
                 removed[nr] = rx + nx * (ry + ny * rz)
                 rlab[nr] = cur
@@ -277,7 +284,7 @@ def frontier_delta(changed, first, kmin, kmax, nb, tkeys, tvals, blocks, bidx, l
         cur = _glab(x, y, z, nbx, nby, bidx, lab)
         if cur == NONE:
             continue  # listed twice
-        _gdel(x, y, z, nbx, nby, bidx, lab, bcount, fstack, meta)
+        _gdel(x, y, z, nbx, nby, bidx, lab, fmask, bcount, fstack, meta)
         if cur >= 0:
             removed[nr] = x + nx * (y + ny * z)
             rlab[nr] = cur
@@ -322,13 +329,15 @@ def neighbour_labels(lins, kmin, kmax, bidx, lab, cs):
 
 
 @njit(cache=True)
-def relabel_components(seeds, kmin, kmax, bidx, lab, first_label, capacity, cs):
+def relabel_components(seeds, kmin, kmax, bidx, lab, fmask, first_label, capacity, cs):
     """BFS over the label grid from ``seeds`` (linear keys), 26-connectivity within cells of ``cs`` voxels.
 
     Every reached voxel gets a new label ``first_label + c``. Returns
     ``(lins, offsets, old_labels)``: the reached keys grouped by component
     (``lins[offsets[c]:offsets[c + 1]]``) and the old labels met (with repeats).
     Seeds that are not frontier voxels or were reached already are skipped.
+    A copy of ``fmask`` marks the voxels not reached yet: the 26 neighbour tests
+    read 8 bytes a block, the labels are read and written once per reached voxel.
     """
     nx = kmax[0] - kmin[0] + 1
     ny = kmax[1] - kmin[1] + 1
@@ -342,6 +351,8 @@ def relabel_components(seeds, kmin, kmax, bidx, lab, first_label, capacity, cs):
     qz = np.empty(capacity, np.int64)
     olds = np.empty(capacity, np.int64)
     offsets = np.empty(capacity + 1, np.int64)
+    todo = fmask.copy()  # every frontier voxel carries a label < first_label here: all are still to reach
+    one = np.uint64(1)
     n = 0
     nc = 0
     offsets[0] = 0
@@ -350,8 +361,11 @@ def relabel_components(seeds, kmin, kmax, bidx, lab, first_label, capacity, cs):
         sx = seed % nx
         sy = (seed // nx) % ny
         sz = seed // (nx * ny)
-        old = _glab(sx, sy, sz, nbx, nby, bidx, lab)
-        if old == NONE or old >= first_label:
+        sb = bidx[(sx >> 2) + nbx * ((sy >> 2) + nby * (sz >> 2))]
+        if sb < 0:
+            continue
+        so = np.uint64((sx & 3) + 4 * (sy & 3) + 16 * (sz & 3))
+        if not (todo[sb] >> so) & one:
             continue
         label = first_label + nc
         # the seed's cell, clipped to the domain: the BFS never leaves it
@@ -361,8 +375,9 @@ def relabel_components(seeds, kmin, kmax, bidx, lab, first_label, capacity, cs):
         x_hi = min(x_lo + cs, nx) - 1
         y_hi = min(y_lo + cs, ny) - 1
         z_hi = min(z_lo + cs, nz) - 1
-        olds[n] = old
-        lab[bidx[(sx >> 2) + nbx * ((sy >> 2) + nby * (sz >> 2))], (sx & 3) + 4 * (sy & 3) + 16 * (sz & 3)] = label
+        todo[sb] &= ~(one << so)
+        olds[n] = lab[sb, so]
+        lab[sb, so] = label
         lins[n] = seed
         qx[n] = sx
         qy[n] = sy
@@ -382,10 +397,10 @@ def relabel_components(seeds, kmin, kmax, bidx, lab, first_label, capacity, cs):
                         b = bidx[(xx >> 2) + row]
                         if b < 0:
                             continue
-                        o = (xx & 3) + sub
-                        v = lab[b, o]
-                        if v != NONE and v < first_label:
-                            olds[n] = v
+                        o = np.uint64((xx & 3) + sub)
+                        if (todo[b] >> o) & one:
+                            todo[b] &= ~(one << o)
+                            olds[n] = lab[b, o]
                             lab[b, o] = label
                             lins[n] = xx + nx * (yy + ny * zz)
                             qx[n] = xx

@@ -141,6 +141,7 @@ class FrontierTracker:
         # the frontier set as a block-sparse label grid (see frontier_kernels); sized in _attach
         self._bidx = np.full(1, -1, np.int32)
         self._lab = np.full((0, fk.BLOCK_VOXELS), fk.NONE, np.int32)
+        self._fmask = np.zeros(0, np.uint64)
         self._bcount = np.zeros(0, np.int32)
         self._fstack = np.zeros(0, np.int64)
         self._meta = np.zeros(3, np.int64)  # frontier voxels, blocks ever used, free blocks
@@ -228,14 +229,16 @@ class FrontierTracker:
             new_cap *= 2
         lab = np.full((new_cap, fk.BLOCK_VOXELS), fk.NONE, np.int32)
         lab[:cap] = self._lab
+        fmask = np.zeros(new_cap, np.uint64)
+        fmask[:cap] = self._fmask
         bcount = np.zeros(new_cap, np.int32)
         bcount[:cap] = self._bcount
         fstack = np.zeros(new_cap, np.int64)
         fstack[:cap] = self._fstack
-        self._lab, self._bcount, self._fstack = lab, bcount, fstack
+        self._lab, self._fmask, self._bcount, self._fstack = lab, fmask, bcount, fstack
 
     def _grid(self):
-        return self._bidx, self._lab, self._bcount, self._fstack, self._meta
+        return self._bidx, self._lab, self._fmask, self._bcount, self._fstack, self._meta
 
     def recompute(self, m) -> FrontierUpdate:
         """Full recomputation over the map's known voxels (not over Ω)."""
@@ -318,7 +321,8 @@ class FrontierTracker:
         if first > _MAX_LABEL:
             raise MappingError("frontier labels exhausted; call recompute()")  # int32 labels in the grid
         lins, offsets, olds = fk.relabel_components(np.ascontiguousarray(seeds, np.int64), m._kmin, m._kmax,
-                                                    self._bidx, self._lab, first, max(1, self.n_frontier_voxels),
+                                                    self._bidx, self._lab, self._fmask, first,
+                                                    max(1, self.n_frontier_voxels),
                                                     self._cell)
         # safety net: a component reached that was not marked affected is dropped too
         stray = [c for c in np.unique(olds[olds >= 0]).tolist() if c in self._comps]

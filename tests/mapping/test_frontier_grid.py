@@ -27,6 +27,9 @@ def _check_grid(ft, m):
     assert np.all(ft._bcount[used] == (ft._lab[used] >= -1).sum(axis=1))
     free = ft._fstack[:ft._meta[2]]
     assert not np.isin(free, used).any()
+    # the per-block bit mask marks exactly the frontier voxels (the component search reads it)
+    bits = (ft._fmask[:, None] >> np.arange(fk.BLOCK_VOXELS, dtype=np.uint64)) & np.uint64(1)
+    np.testing.assert_array_equal(bits.astype(bool), ft._lab >= -1)
 
 
 @settings(max_examples=10, deadline=None)
