@@ -18,7 +18,15 @@ Voxels are named by their linear domain key ``lin = rx + nx (ry + ny rz)``
 import numpy as np
 from numba import njit
 
-from geoexplore.mapping.raycast import UNKNOWN, camera_at, in_view, line_of_sight_free, table_lookup
+from geoexplore.mapping.raycast import (
+    UNKNOWN,
+    _blocked_near_target,
+    camera_at,
+    in_view,
+    line_of_sight_bits,
+    line_of_sight_free,
+    table_lookup,
+)
 
 NONE = np.int32(-2)
 BLOCK_SHIFT = 2  # 4 voxels per block side: frontier voxels lie on surfaces, small blocks waste less
@@ -111,6 +119,20 @@ def grid_insert(lins, kmin, kmax, bidx, lab, fmask, bcount, fstack, meta):
         z = q // (nx * ny)
         if _glab(x, y, z, nbx, nby, bidx, lab) == NONE:
             _gadd(x, y, z, nbx, nby, bidx, lab, fmask, bcount, fstack, meta)
+
+
+@njit(cache=True)
+def lin_to_keys(lins, kmin, kmax):
+    """(n, 3) int64 global keys of the linear domain keys ``lins`` (n,)."""
+    nx = kmax[0] - kmin[0] + 1
+    ny = kmax[1] - kmin[1] + 1
+    out = np.empty((lins.shape[0], 3), np.int64)
+    for i in range(lins.shape[0]):
+        q = lins[i]
+        out[i, 0] = q % nx + kmin[0]
+        out[i, 1] = (q // nx) % ny + kmin[1]
+        out[i, 2] = q // (nx * ny) + kmin[2]
+    return out
 
 
 @njit(cache=True)
@@ -599,17 +621,20 @@ def _is_clear(px, py, pz, offsets, lower_bounds, res, inv_res, kmin, kmax, nb, t
 
 @njit(cache=True, inline="always")
 def _gain_at_least(i, need, cand, yaw, t_lo, t_hi, targets, R_bc, t_bc, intr, max_range, res, inv_res, kmin, kmax,
-                   nb, tkeys, tvals, blocks, rwc, infr):
+                   nb, tkeys, tvals, blocks, bits, rwc, infr):
     """``view_gains`` of candidate i (the same tests, the same ray walk), or -1 once it cannot reach ``need``.
 
     Stopping early is what makes the branch and bound cheap: most candidates
-    fall behind the k-th best gain after a fraction of their targets.
+    fall behind the k-th best gain after a fraction of their targets. With a
+    free bit set (``bits``, empty for none) a line is first tried for a certain
+    block near its target, then walked on the bits: the same answers, cheaper.
     """
     r2max = max_range * max_range
     k0, k1, k2 = kmin[0], kmin[1], kmin[2]
     R0, R1, R2 = kmax[0] - k0, kmax[1] - k1, kmax[2] - k2
     nbx, nby = nb[0], nb[1]
     hmask = tkeys.shape[0] - 1
+    use_bits = bits.shape[0] > 0
     ox, oy, oz = camera_at(cand[i, 0], cand[i, 1], cand[i, 2], yaw[i], R_bc, t_bc, rwc)
     # first the frustum (cheap), then the walks: give up once the targets left in the frustum cannot reach need
     nf = 0
@@ -623,16 +648,21 @@ def _gain_at_least(i, need, cand, yaw, t_lo, t_hi, targets, R_bc, t_bc, intr, ma
         if g + (nf - jj) < need:
             return -1
         j = infr[jj]
+        tx, ty, tz = targets[j, 0], targets[j, 1], targets[j, 2]
         # line of sight through free voxels only, the target's own voxel excluded
-        if line_of_sight_free(ox, oy, oz, targets[j, 0], targets[j, 1], targets[j, 2], res, inv_res, k0, k1, k2,
-                              R0, R1, R2, nbx, nby, hmask, tkeys, tvals, blocks):
+        if use_bits:
+            if not _blocked_near_target(ox, oy, oz, tx, ty, tz, res, inv_res, k0, k1, k2, R0, R1, R2, bits, 12) \
+                    and line_of_sight_bits(ox, oy, oz, tx, ty, tz, res, inv_res, k0, k1, k2, R0, R1, R2, bits):
+                g += 1
+        elif line_of_sight_free(ox, oy, oz, tx, ty, tz, res, inv_res, k0, k1, k2, R0, R1, R2, nbx, nby, hmask,
+                                tkeys, tvals, blocks):
             g += 1
     return g
 
 
 @njit(cache=True)
 def select_viewpoints(order, group_start, bound, cand, yaw, t_lo, t_hi, targets, R_bc, t_bc, intr, max_range, res,
-                      kmin, kmax, nb, tkeys, tvals, blocks, offsets, lower_bounds, unknown_is_obstacle, clearance,
+                      kmin, kmax, nb, tkeys, tvals, blocks, bits, offsets, lower_bounds, unknown_is_obstacle, clearance,
                       k, min_gain):
     """Exact gains of the candidates that can reach a cluster's best ``k``, by branch and bound.
 
@@ -644,7 +674,8 @@ def select_viewpoints(order, group_start, bound, cand, yaw, t_lo, t_hi, targets,
     exceeds the next bound: no candidate left can enter the best k.
     Returns (c,) int64 gains: exact for every candidate that can be among its
     cluster's best k, -1 for the others (not evaluated, unsafe, below ``min_gain``
-    or behind the k best).
+    or behind the k best). ``bits``: the map's free bit set, or an empty array to
+    walk the block hash.
     """
     gain = np.full(cand.shape[0], -1, np.int64)
     top = np.empty(k, np.int64)
@@ -669,7 +700,7 @@ def select_viewpoints(order, group_start, bound, cand, yaw, t_lo, t_hi, targets,
             # a tie with the k-th best can still win on distance or order: only a smaller gain is dropped
             need = top[k - 1] if nt == k else min_gain
             v = _gain_at_least(i, need, cand, yaw, t_lo, t_hi, targets, R_bc, t_bc, intr, max_range, res, inv_res,
-                               kmin, kmax, nb, tkeys, tvals, blocks, rwc, infr)
+                               kmin, kmax, nb, tkeys, tvals, blocks, bits, rwc, infr)
             if v < need:
                 continue
             gain[i] = v

@@ -189,12 +189,8 @@ class FrontierTracker:
         return len(self._clusters)
 
     def _lin_to_keys(self, lin):
-        kmin = np.asarray(self._geom[1], np.int64)
-        n = np.asarray(self._geom[2], np.int64) - kmin + 1
-        x = lin % n[0]
-        y = (lin // n[0]) % n[1]
-        z = lin // (n[0] * n[1])
-        return np.stack([x, y, z], axis=1) + kmin
+        return fk.lin_to_keys(np.ascontiguousarray(lin, np.int64), np.asarray(self._geom[1], np.int64),
+                              np.asarray(self._geom[2], np.int64))
 
     def frontier_keys(self) -> np.ndarray:
         """(n, 3) int64 every frontier voxel (small components included), sorted by linear key."""
@@ -324,8 +320,10 @@ class FrontierTracker:
                                                     self._bidx, self._lab, self._fmask, first,
                                                     max(1, self.n_frontier_voxels),
                                                     self._cell)
-        # safety net: a component reached that was not marked affected is dropped too
-        stray = [c for c in np.unique(olds[olds >= 0]).tolist() if c in self._comps]
+        # safety net: a component reached that was not marked affected is dropped too (the BFS meets the old
+        # labels in long runs: drop the repeats before the sort)
+        runs = olds[np.flatnonzero(np.diff(olds, prepend=-3))]
+        stray = [c for c in np.unique(runs[runs >= 0]).tolist() if c in self._comps]
         if stray:
             log.warning("frontier relabel reached %d components not marked affected", len(stray))
             self._drop_components(stray)

@@ -150,6 +150,27 @@ class _MapView:
         """(3,) int64 highest voxel key of the domain (inclusive)."""
         return self._kmax.copy()
 
+    _fbits_cache = None  # ((epoch, scan index), bits) of the last free_bit_set() of this view
+
+    def free_bit_set(self) -> np.ndarray | None:
+        """The known-free voxels as one bit per voxel of the domain (:func:`raycast.free_bits`).
+
+        Built on first use after each scan and kept with the view (a snapshot taken at the
+        same scan shares the map's), so the frontier layer's and the planner's line-of-sight
+        walks read one set. None when the domain has more than ``raycast.MAX_BITSET_VOXELS``
+        voxels: callers then walk the block hash.
+        """
+        key = (self._epoch, self._scan_index)
+        c = self._fbits_cache
+        if c is not None and c[0] == key:
+            return c[1]
+        n = np.prod((self._kmax - self._kmin + 1).astype(np.float64))
+        if n > rc.MAX_BITSET_VOXELS:
+            return None
+        bits = _readonly(rc.free_bits(self._bkeys, self._nblk, self._blocks, self._kmin, self._kmax, self._nb))
+        self._fbits_cache = (key, bits)
+        return bits
+
     @property
     def scan_count(self) -> int:
         return self._scan_index
@@ -425,6 +446,9 @@ class MapSnapshot(_MapView):
         self._last = m._last
         self._occ_log = tuple(m._occ_log)  # entries are immutable; the tuple fixes their number
         self._dist_offsets = m._dist_offsets  # immutable cached tables, safe to share
+        c = m._fbits_cache
+        if c is not None and c[0] == (m._epoch, m._scan_index):
+            self._fbits_cache = c  # read-only bits of this very map state
 
     def snapshot(self) -> "MapSnapshot":
         return self

@@ -808,6 +808,11 @@ def view_gains(cand, yaw, t_lo, t_hi, targets, R_bc, t_bc, intr, max_range, res,
     return out
 
 
+# Dense bit sets over the domain (free_bits) up to this many voxels (32 MB a set); the block hash beyond
+# (a city-block Ω at 0.1 m), so the map's memory stays proportional to what it has observed.
+MAX_BITSET_VOXELS = 2**28
+
+
 @njit(cache=True)
 def free_bits(bkeys, nblk, blocks, kmin, kmax, nb):
     """The map's free voxels as a dense bit set over the domain, for many line-of-sight walks.

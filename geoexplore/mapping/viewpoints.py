@@ -153,6 +153,16 @@ def viewpoints_for_cluster(view, keys, config: ViewpointConfig | None = None, ca
     return viewpoints_for_clusters(view, [keys], config, camera, T_body_cam)[0]
 
 
+_NO_BITS = np.zeros(0, np.uint8)
+_NO_BITS.flags.writeable = False
+
+
+def _bits_or_empty(view) -> np.ndarray:
+    """The view's free bit set, or an empty read-only array (a domain too big: walk the block hash)."""
+    bits = view.free_bit_set()
+    return _NO_BITS if bits is None else bits
+
+
 def viewpoints_for_clusters(view, keys_list, config: ViewpointConfig | None = None,
                             camera: PinholeCamera | None = None, T_body_cam: np.ndarray | None = None) -> list:
     """:func:`viewpoints_for_cluster` for many clusters at once (one pass of each kernel).
@@ -216,7 +226,7 @@ def viewpoints_for_clusters(view, keys_list, config: ViewpointConfig | None = No
         off, lb = np.zeros((0, 3), np.int64), np.zeros(0)
     gain = fk.select_viewpoints(by_bound, group_start, bound, cand, yaw, t_lo, t_hi, targets, R_bc, t_bc, intr,
                                 float(cfg.max_range), res, view._kmin, view._kmax, view._nb, view._tkeys,
-                                view._tvals, view._blocks, off, lb, bool(cfg.unknown_is_obstacle),
+                                view._tvals, view._blocks, _bits_or_empty(view), off, lb, bool(cfg.unknown_is_obstacle),
                                 float(cfg.clearance), int(cfg.max_viewpoints), int(cfg.min_gain))
     # per cluster: best gain first; ties nearer to the centroid, then sampling order (deterministic)
     order = np.lexsort((idx, near, -gain, owner))

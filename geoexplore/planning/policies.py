@@ -50,10 +50,6 @@ from geoexplore.planning.snapshot import Path, PlanFailure, PlannerSnapshot, wra
 
 log = logging.getLogger(__name__)
 
-# visible gains walk a dense bit set of the domain's free voxels up to this size (32 MB), the map's
-# block hash beyond (a city-block Ω at 0.1 m)
-_MAX_BITSET_VOXELS = 2**28
-
 PlanResult = Path | VelocityCommand | PlanFailure
 
 
@@ -573,18 +569,25 @@ class GainPlanner(FrontierPlanner):
         keys = [np.asarray(f.keys, dtype=np.int64).reshape(-1, 3) for f in snapshot.frontiers]
         if not keys or len(cands) == 0:
             return np.zeros(len(cands))
-        K = np.concatenate(keys)
         # Only a sample of ``visible_targets`` targets is ray cast, so a sample of the frontier voxels
         # (4x that many, evenly in key order) is expanded; the target count is scaled back to all of them.
-        n_all = len(K)
+        sizes = np.array([len(k) for k in keys], dtype=np.int64)
+        n_all = int(sizes.sum())
         if n_all > 4 * self.config.visible_targets:
-            K = K[np.linspace(0, n_all - 1, 4 * self.config.visible_targets).round().astype(np.int64)]
+            # the rows of the concatenation the sample takes, read from each frontier's own array
+            pick = np.linspace(0, n_all - 1, 4 * self.config.visible_targets).round().astype(np.int64)
+            ends = np.cumsum(sizes)
+            cut = np.searchsorted(pick, ends)
+            K = np.concatenate([k[pick[a:b] - (e - len(k))] for k, e, a, b in zip(keys, ends, np.r_[0, cut[:-1]], cut)])
+        else:
+            K = np.concatenate(keys)
         res = float(view.resolution)
         lo = np.asarray(snapshot.omega.lo, dtype=np.float64)
         hi = np.asarray(snapshot.omega.hi, dtype=np.float64)
         # the distinct unknown neighbours inside Ω in (x, y, z) order: one kernel, then a sort of their codes
         shape = view._kmax - view._kmin + 1
-        small = float(np.prod(shape.astype(np.float64))) <= _MAX_BITSET_VOXELS
+        bits = view.free_bit_set()  # None for a domain too big for dense bit sets
+        small = bits is not None
         seen = np.zeros((int(np.prod(shape)) + 7) >> 3 if small else 0, np.uint8)
         code = fk.unknown_face_neighbours(np.ascontiguousarray(K), lo, hi, res, view._kmin, view._kmax, view._nb,
                                           view._tkeys, view._tvals, view._blocks, seen)
@@ -612,7 +615,6 @@ class GainPlanner(FrontierPlanner):
         if small:
             # one bit per voxel of the domain: every walk step is a byte read instead of a block hash;
             # the targets in xy columns of a fifth of the range: each viewpoint visits those it can see
-            bits = rc.free_bits(view._bkeys, view._nblk, view._blocks, view._kmin, view._kmax, view._nb)
             cell = max(4.0 * res, 0.2 * float(rng_m))
             g = view_gains_cells(pos, yaw, *bin_targets_xy(P, cell), cell, *tail, bits)
         else:
