@@ -383,9 +383,10 @@ class _MapView:
     # ---------------------------------------------------------------- memory
     @property
     def nbytes(self) -> int:
-        """Bytes of the arrays the map holds (allocated capacity included)."""
+        """Bytes of the arrays the map holds (allocated capacity included; the free bit set once built)."""
+        c = self._fbits_cache
         return int(self._blocks.nbytes + self._bkeys.nbytes + self._tkeys.nbytes + self._tvals.nbytes
-                   + getattr(self, "_block_slot", np.zeros(0)).nbytes)
+                   + getattr(self, "_block_slot", np.zeros(0)).nbytes + (c[1].nbytes if c is not None else 0))
 
     @property
     def n_blocks(self) -> int:

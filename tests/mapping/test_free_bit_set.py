@@ -27,7 +27,9 @@ def _fresh(view):
 
 def test_cached_until_the_map_changes_and_shared_by_a_snapshot():
     m, room, T, rng = _scanned(0)
+    held = m.nbytes
     bits = m.free_bit_set()
+    assert m.nbytes == held + bits.nbytes  # the map's memory counts the set it keeps
     np.testing.assert_array_equal(bits, _fresh(m))
     assert not bits.flags.writeable
     assert m.free_bit_set() is bits  # kept until the next scan
