@@ -543,7 +543,9 @@ class Explorer:
         """The planner's immutable input at ``t``."""
         from geoexplore.planning.snapshot import PlannerSnapshot
 
-        return PlannerSnapshot(t, T_world_body, self.map.snapshot(), self.omega, frontiers=self.frontiers.frontiers,
+        # the frontiers first: their new viewpoints build the map's free bit set, which the snapshot then shares
+        frontiers = self.frontiers.frontiers
+        return PlannerSnapshot(t, T_world_body, self.map.snapshot(), self.omega, frontiers=frontiers,
                                points=self._last_points, colliding=bool(colliding), tracking=tracking,
                                obstacles=self._landmark_points(),
                                map_version=self.map.scan_count)
