@@ -18,15 +18,7 @@ Voxels are named by their linear domain key ``lin = rx + nx (ry + ny rz)``
 import numpy as np
 from numba import njit
 
-from geoexplore.mapping.raycast import (
-    UNKNOWN,
-    _blocked_near_target,
-    camera_at,
-    in_view,
-    line_of_sight_bits,
-    line_of_sight_free,
-    table_lookup,
-)
+from geoexplore.mapping.raycast import UNKNOWN, camera_at, in_view, line_of_sight_free, sight_free_bits, table_lookup
 
 NONE = np.int32(-2)
 BLOCK_SHIFT = 2  # 4 voxels per block side: frontier voxels lie on surfaces, small blocks waste less
@@ -651,8 +643,7 @@ def _gain_at_least(i, need, cand, yaw, t_lo, t_hi, targets, R_bc, t_bc, intr, ma
         tx, ty, tz = targets[j, 0], targets[j, 1], targets[j, 2]
         # line of sight through free voxels only, the target's own voxel excluded
         if use_bits:
-            if not _blocked_near_target(ox, oy, oz, tx, ty, tz, res, inv_res, k0, k1, k2, R0, R1, R2, bits, 12) \
-                    and line_of_sight_bits(ox, oy, oz, tx, ty, tz, res, inv_res, k0, k1, k2, R0, R1, R2, bits):
+            if sight_free_bits(ox, oy, oz, tx, ty, tz, res, inv_res, k0, k1, k2, R0, R1, R2, bits):
                 g += 1
         elif line_of_sight_free(ox, oy, oz, tx, ty, tz, res, inv_res, k0, k1, k2, R0, R1, R2, nbx, nby, hmask,
                                 tkeys, tvals, blocks):

@@ -15,7 +15,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from geoexplore.mapping.raycast import _blocked_near_target, camera_at, in_view, line_of_sight_bits
+from geoexplore.mapping.raycast import camera_at, in_view, sight_free_bits
 
 # Slack of the column culls, metres (and pixel-metres for the wedge): far above the rounding of the
 # exact tests (~1e-12 here), far below a column, so no pair the exact tests accept is ever skipped.
@@ -134,9 +134,7 @@ def view_gains_cells(cand, yaw, targets, start, origin, shape, cell, R_bc, t_bc,
                     tx, ty, tz = targets[j, 0], targets[j, 1], targets[j, 2]
                     if not in_view(tx - ox, ty - oy, tz - oz, rwc, r2max, 1e-9, intr, 0.0):
                         continue
-                    if _blocked_near_target(ox, oy, oz, tx, ty, tz, res, inv_res, k0, k1, k2, R0, R1, R2, bits, 12):
-                        continue
-                    if line_of_sight_bits(ox, oy, oz, tx, ty, tz, res, inv_res, k0, k1, k2, R0, R1, R2, bits):
+                    if sight_free_bits(ox, oy, oz, tx, ty, tz, res, inv_res, k0, k1, k2, R0, R1, R2, bits):
                         g += 1
         out[i] = g
     return out

@@ -933,3 +933,15 @@ def _blocked_near_target(ox, oy, oz, tx, ty, tz, res, inv_res, k0, k1, k2, R0, R
         if not (bits[lin >> 3] >> (lin & 7)) & 1:
             return True
     return False
+
+
+@njit(cache=True, inline="always")
+def sight_free_bits(ox, oy, oz, tx, ty, tz, res, inv_res, k0, k1, k2, R0, R1, R2, bits) -> bool:
+    """:func:`line_of_sight_bits`, tried first for a certain block near the target (``_blocked_near_target``).
+
+    The same answer as the walk alone: most lines that fail are blocked a few voxels before
+    their target, where the backward samples find it before the forward walk would.
+    """
+    if _blocked_near_target(ox, oy, oz, tx, ty, tz, res, inv_res, k0, k1, k2, R0, R1, R2, bits, 12):
+        return False
+    return line_of_sight_bits(ox, oy, oz, tx, ty, tz, res, inv_res, k0, k1, k2, R0, R1, R2, bits)

@@ -112,13 +112,11 @@ class ViewpointConfig:
 
 def cluster_unknown_neighbours(view, keys: np.ndarray) -> np.ndarray:
     """(u, 3) int64 unique unknown 6-neighbours inside the domain of the voxels ``keys`` (k, 3)."""
-    from geoexplore.mapping.frontier_kernels import unknown_neighbours
+    from geoexplore.mapping.frontier_kernels import lin_to_keys, unknown_neighbours
 
     K = np.ascontiguousarray(keys, dtype=np.int64)
     lin = np.unique(unknown_neighbours(K, view._kmin, view._kmax, view._nb, view._tkeys, view._tvals, view._blocks))
-    kmin = view._kmin
-    n = view._kmax - kmin + 1
-    return np.stack([lin % n[0], (lin // n[0]) % n[1], lin // (n[0] * n[1])], axis=1) + kmin
+    return lin_to_keys(lin, view._kmin, view._kmax)
 
 
 def candidate_positions(centroid: np.ndarray, config: ViewpointConfig) -> np.ndarray:
