@@ -151,8 +151,8 @@ class BundleAdjustRunner:
 
     def start(self) -> None:
         """Boot the worker now (spawn and GTSAM import take ~1 s), so the first BA does not wait for it."""
-        if self.worker:
-            _shared_pool()
+        if self.worker and _shared_pool() is None:
+            self.worker = False  # it could not start: every problem is solved inline
 
     def submit(self, problem: BAProblem) -> Future:
         """Start solving ``problem``; the returned future's ``result()`` is its :class:`BASolution`."""

@@ -242,6 +242,13 @@ class SlamConfig:
     ba_worker : bool
         Solve local BA in a worker process (:mod:`geoexplore.slam.ba_worker`), beside tracking when
         ``mapping.ba_lag_frames`` > 0. Where it runs does not change the result, only the time it takes.
+    cv_threads : int or None
+        OpenCV threads of the tracking process (``cv2.setNumThreads``, process-wide; 0 runs OpenCV
+        serially, like 1). None: while
+        the BA worker runs, one fewer than the cores this process may use (at least 1), so OpenCV's
+        thread pool does not take the worker's core; without the worker, OpenCV is left as it is.
+        With 2 threads on 2 cores the maze's extraction took 9.0 instead of 6.3 ms per frame and
+        a BA 75 instead of 63 ms (docs/slam.md, Concurrency). The result does not depend on it.
     """
 
     orb: OrbConfig = field(default_factory=OrbConfig)
@@ -253,3 +260,4 @@ class SlamConfig:
     loop_closing: bool = True
     localization_only: bool = False
     ba_worker: bool = True
+    cv_threads: int | None = None

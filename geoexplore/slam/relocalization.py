@@ -26,7 +26,7 @@ import numpy as np
 
 from geoexplore.slam import backend
 from geoexplore.slam.bow import KeyframeDatabase, match_by_bow
-from geoexplore.slam.seeding import ransac_order
+from geoexplore.slam.seeding import pnp_ransac
 
 log = logging.getLogger(__name__)
 
@@ -141,8 +141,6 @@ def relocalize(features, map_, database: KeyframeDatabase, K, seed: int = 0, min
     -------
     RelocResult
     """
-    import cv2
-
     n = len(features)
     none = np.full(n, -1, np.int64)
     if n < 15 or len(database) == 0:
@@ -166,15 +164,9 @@ def relocalize(features, map_, database: KeyframeDatabase, K, seed: int = 0, min
             continue
         pid = pids[i_kf]
         xyz = np.array([map_.points[p].xyz for p in pid.tolist()])
-        order = ransac_order(len(xyz), seed)
-        ok, rvec, tvec, inl = cv2.solvePnPRansac(xyz[order], features.uv_un[i_fr][order].astype(np.float64), K, None,
-                                                 iterationsCount=300, reprojectionError=pnp_reproj_px,
-                                                 confidence=0.99, flags=cv2.SOLVEPNP_EPNP)
-        if not ok or inl is None or len(inl) < 10:
+        T = pnp_ransac(xyz, features.uv_un[i_fr], K, seed, reproj_px=pnp_reproj_px)
+        if T is None:
             continue
-        T = np.eye(4)
-        T[:3, :3] = cv2.Rodrigues(rvec)[0]
-        T[:3, 3] = tvec.reshape(3)
         frame_pids = none.copy()
         frame_pids[i_fr] = pid
         T, frame_pids, n_in = _optimise(features, frame_pids, map_, K, T)

@@ -87,6 +87,23 @@ def _inv(T):
     return out
 
 
+
+def _set_cv_threads(cv_threads, ba_worker: bool) -> None:
+    """Size OpenCV's thread pool in this process (``SlamConfig.cv_threads``; None: leave the BA worker a core)."""
+    import os
+
+    if cv_threads is not None and (isinstance(cv_threads, bool) or not isinstance(cv_threads, int) or cv_threads < 0):
+        raise SlamError(f"SlamConfig.cv_threads must be None or an int >= 0, got {cv_threads!r}")
+    if cv_threads is None:
+        if not ba_worker:
+            return
+        cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+        cv_threads = max(cores - 1, 1)
+    import cv2
+
+    cv2.setNumThreads(int(cv_threads))
+
+
 class Slam:
     """Monocular ORB SLAM on a GTSAM back end.
 
@@ -126,6 +143,7 @@ class Slam:
         self._ba_runner = BundleAdjustRunner(worker=config.ba_worker and config.local_ba
                                              and config.mapping.ba_lag_frames > 0)
         self._ba_runner.start()  # boots while the map initialises
+        _set_cv_threads(config.cv_threads, self._ba_runner.worker)
         self._start_map()
         self.atlas = self._make_atlas() if config.loop_closing and not config.localization_only else None
         if map is not None:

@@ -18,7 +18,7 @@ from geoexplore.slam.config import TrackingConfig
 from geoexplore.slam.map import Keyframe, Map
 from geoexplore.slam.matching import TH_HIGH, TH_LOW, match_masked, rotation_consistent, search_by_projection
 from geoexplore.slam.orb import OrbFeatures
-from geoexplore.slam.seeding import ransac_order
+from geoexplore.slam.seeding import pnp_ransac
 
 log = logging.getLogger(__name__)
 
@@ -365,8 +365,6 @@ def relocalize(frame: Frame, candidates: list, map_: Map, K, cfg: TrackingConfig
         Falsy unless some candidate gives >= ``min_inliers`` inliers (ORB-SLAM: 50).
     keyframe : Keyframe or None
     """
-    import cv2
-
     f = frame.features
     best = backend.PoseOptResult(np.eye(4), np.zeros(0, bool), 0, False, "no candidate")
     for kf in candidates:
@@ -379,15 +377,9 @@ def relocalize(frame: Frame, candidates: list, map_: Map, K, cfg: TrackingConfig
             continue
         pids = kf.point_ids[kidx][i_kf]
         xyz = np.array([map_.points[p].xyz for p in pids.tolist()])
-        order = ransac_order(len(xyz), seed)  # the seed reaches OpenCV's RANSAC only this way
-        ok, rvec, tvec, inl = cv2.solvePnPRansac(xyz[order], f.uv_un[i_fr][order], K, None, iterationsCount=300,
-                                                 reprojectionError=5.991 ** 0.5 * 2, confidence=0.99,
-                                                 flags=cv2.SOLVEPNP_EPNP)
-        if not ok or inl is None or len(inl) < 10:
+        T = pnp_ransac(xyz, f.uv_un[i_fr], K, seed, reproj_px=5.991 ** 0.5 * 2)
+        if T is None:
             continue
-        T = np.eye(4)
-        T[:3, :3] = cv2.Rodrigues(rvec)[0]
-        T[:3, 3] = tvec.reshape(3)
         frame.point_ids[:] = -1
         frame.point_ids[i_fr] = pids
         res = optimize_frame_pose(frame, map_, K, T, cfg)

@@ -306,3 +306,32 @@ def test_initial_map_below_min_map_points_is_dropped(room60):
     slam, results = run(imgs[:25], stamps[:25], cfg)
     assert all(r.state == "not_initialized" for r in results)
     assert not slam.map.keyframes
+
+
+@pytest.fixture
+def cv_threads_restored():
+    import cv2
+
+    before = cv2.getNumThreads()
+    yield cv2
+    cv2.setNumThreads(before)
+
+
+def test_cv_threads_leave_the_ba_worker_a_core(cv_threads_restored, monkeypatch):
+    cv2 = cv_threads_restored
+    import os
+
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0, 1, 2})
+    cv2.setNumThreads(3)
+    Slam(ARDRONE_FRONT, SlamConfig(ba_worker=False))
+    assert cv2.getNumThreads() == 3  # no worker: OpenCV is left alone
+    Slam(ARDRONE_FRONT, SlamConfig(cv_threads=2, ba_worker=False))
+    assert cv2.getNumThreads() == 2
+    slam = Slam(ARDRONE_FRONT, SlamConfig())
+    assert cv2.getNumThreads() == (2 if slam._ba_runner.worker else 3)
+
+
+@pytest.mark.parametrize("bad", [-1, 1.5, True, "2"])
+def test_bad_cv_threads_is_a_clear_error(bad, cv_threads_restored):
+    with pytest.raises(SlamError, match="cv_threads"):
+        Slam(ARDRONE_FRONT, SlamConfig(cv_threads=bad))
