@@ -7,7 +7,9 @@
 Without ``--seq`` it records the room orbit with ``geoexplore sim record`` into a
 temporary folder. Frames are preloaded into memory for both systems (as the
 ORB-SLAM3 runner in ../shared/tools/orbslam3_peer does), so FPS is tracking +
-mapping + loop closing, excluding initialisation and image loading. Prints
+mapping + loop closing, excluding initialisation and image loading. With the peer,
+the runs alternate (ours with seed i, then the peer's run i), so the host's drift in speed
+hits both alike; the ratio row also gives the median of the paired runs' ratios. Prints
 Markdown tables (thesis Table 3 style) with the machine.
 """
 
@@ -151,8 +153,20 @@ def main(argv=None):
 
             seq = Sequence(seq.name, seq.camera, seq.T_body_cam, seq.timestamps[:n], seq.image_paths[:n],
                            seq.groundtruth, seq.groundtruth_frame, seq.rate_hz, root=seq.root)
-        for ex, ba, ds in itertools.product(args.extractors, args.ba, args.downscale):
-            rows = [run_geoexplore(seq, images, ds, ex, seed, ba) for seed in range(args.runs)]
+        combos = list(itertools.product(args.extractors, args.ba, args.downscale))
+        peer = bool(args.peer_python and args.peer_vocab and args.peer_settings)
+        # Runs alternate between the systems (ours with seed i, then the peer's run i): this host's speed
+        # drifts by 15-25 % within minutes, and alternation puts both systems in the same minutes.
+        ours_rows = {c: [] for c in combos}
+        peer_rows = []
+        for i in range(args.runs):
+            for ex, ba, ds in combos:
+                ours_rows[(ex, ba, ds)].append(run_geoexplore(seq, images, ds, ex, i, ba))
+            if peer:
+                peer_rows.append(run_peer(args.peer_python, args.peer_dir, sd, args.peer_vocab, args.peer_settings,
+                                          Path(tempfile.mkdtemp()) / "peer"))
+        for ex, ba, ds in combos:
+            rows = ours_rows[(ex, ba, ds)]
             med = {k: float(np.median([r[k] for r in rows])) for k in ("fps", "tracked", "ate", "path",
                                                                       "keyframes", "loops")}
             print(f"| {seq.name} | geoexplore | {ex} | {ba} | {ds} | {med['fps']:.1f} | "
@@ -161,16 +175,16 @@ def main(argv=None):
             splits.append((seq.name, f"{ex}, {ba}", ds, rows[0]["split"]))
             first_fps.setdefault(seq.name, med["fps"])
             first_ate.setdefault(seq.name, med["ate"])
-        if args.peer_python and args.peer_vocab and args.peer_settings:
-            rows = [run_peer(args.peer_python, args.peer_dir, sd, args.peer_vocab, args.peer_settings,
-                             Path(tempfile.mkdtemp()) / "peer") for _ in range(args.runs)]
-            med = {k: float(np.median([r[k] for r in rows])) for k in ("fps", "tracked", "ate")}
+        if peer:
+            med = {k: float(np.median([r[k] for r in peer_rows])) for k in ("fps", "tracked", "ate")}
             print(f"| {seq.name} | ORB-SLAM3 | - | threads | 1.0 | {med['fps']:.1f} | {100 * med['tracked']:.1f} % "
                   f"| {100 * med['ate']:.2f} cm | | | |")
-            ours = [r for r in splits if r[0] == seq.name]
-            if ours:
-                print(f"| {seq.name} | ratio geoexplore / ORB-SLAM3 (first row) | | | | "
-                      f"{first_fps[seq.name] / med['fps']:.2f} x | | {first_ate[seq.name] / med['ate']:.2f} x | | | |")
+            # the median of the paired runs' ratios: each pair ran in the same minute
+            pairs = [a["fps"] / b["fps"] for a, b in zip(ours_rows[combos[0]], peer_rows) if b["fps"]]
+            paired = f" (paired runs: median {np.median(pairs):.2f} x)" if pairs else ""
+            print(f"| {seq.name} | ratio geoexplore / ORB-SLAM3 (first row) | | | | "
+                  f"{first_fps[seq.name] / med['fps']:.2f} x{paired} | | {first_ate[seq.name] / med['ate']:.2f} x "
+                  "| | | |")
         else:
             print(f"| {seq.name} | ORB-SLAM3 | - | threads | 1.0 | not run (no --peer-python); the peer's README "
                   "reports 87 FPS at 640x360, 99.6 % tracked, 1.4 cm on a 30 m loop | | | | | |")

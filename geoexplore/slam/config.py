@@ -247,8 +247,9 @@ class SlamConfig:
         serially, like 1). None: while
         the BA worker runs, one fewer than the cores this process may use (at least 1), so OpenCV's
         thread pool does not take the worker's core; without the worker, OpenCV is left as it is.
-        With 2 threads on 2 cores the maze's extraction took 9.0 instead of 6.3 ms per frame and
-        a BA 75 instead of 63 ms (docs/slam.md, Concurrency). The result does not depend on it.
+        With 2 threads on 2 cores the quick maze ran at 27.5 instead of 32.4 FPS, a BA in the worker
+        took 72.6 instead of 65.0 ms (medians of 9 alternating pairs; docs/slam.md, Concurrency).
+        The result does not depend on it.
     """
 
     orb: OrbConfig = field(default_factory=OrbConfig)
