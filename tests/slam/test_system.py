@@ -327,7 +327,8 @@ def test_cv_threads_leave_the_ba_worker_a_core(cv_threads_restored, monkeypatch)
     assert cv2.getNumThreads() == 3  # no worker: OpenCV is left alone
     Slam(ARDRONE_FRONT, SlamConfig(cv_threads=2, ba_worker=False))
     assert cv2.getNumThreads() == 2
-    slam = Slam(ARDRONE_FRONT, SlamConfig())
+    cv2.setNumThreads(3)
+    slam = Slam(ARDRONE_FRONT, SlamConfig())  # 3 cores, one for the worker (if it could start)
     assert cv2.getNumThreads() == (2 if slam._ba_runner.worker else 3)
 
 
