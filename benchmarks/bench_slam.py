@@ -143,7 +143,6 @@ def main(argv=None):
           "| ATE RMSE (Sim3) | ATE % of path | keyframes | loops |")
     print("|---|---|---|---|---|---|---|---|---|---|---|")
     splits = []
-    first_fps, first_ate = {}, {}
     for sd in seqs:
         seq = open_sequence(sd)
         n = len(seq) if args.max_frames is None else min(len(seq), args.max_frames)
@@ -156,7 +155,7 @@ def main(argv=None):
         combos = list(itertools.product(args.extractors, args.ba, args.downscale))
         peer = bool(args.peer_python and args.peer_vocab and args.peer_settings)
         # Runs alternate between the systems (ours with seed i, then the peer's run i): this host's speed
-        # drifts by 15-25 % within minutes, and alternation puts both systems in the same minutes.
+        # drifts by 25-40 % within a quarter hour, and alternation puts both systems in the same minutes.
         ours_rows = {c: [] for c in combos}
         peer_rows = []
         for i in range(args.runs):
@@ -173,18 +172,18 @@ def main(argv=None):
                   f"{100 * med['tracked']:.1f} % | {100 * med['ate']:.2f} cm | {100 * med['ate'] / med['path']:.2f} % "
                   f"| {med['keyframes']:.0f} | {med['loops']:.0f} |", flush=True)
             splits.append((seq.name, f"{ex}, {ba}", ds, rows[0]["split"]))
-            first_fps.setdefault(seq.name, med["fps"])
-            first_ate.setdefault(seq.name, med["ate"])
         if peer:
             med = {k: float(np.median([r[k] for r in peer_rows])) for k in ("fps", "tracked", "ate")}
             print(f"| {seq.name} | ORB-SLAM3 | - | threads | 1.0 | {med['fps']:.1f} | {100 * med['tracked']:.1f} % "
                   f"| {100 * med['ate']:.2f} cm | | | |")
+            first = ours_rows[combos[0]]
+            ratio_fps = float(np.median([r["fps"] for r in first])) / med["fps"]
+            ratio_ate = float(np.median([r["ate"] for r in first])) / med["ate"]
             # the median of the paired runs' ratios: each pair ran in the same minute
-            pairs = [a["fps"] / b["fps"] for a, b in zip(ours_rows[combos[0]], peer_rows) if b["fps"]]
+            pairs = [a["fps"] / b["fps"] for a, b in zip(first, peer_rows) if b["fps"]]
             paired = f" (paired runs: median {np.median(pairs):.2f} x)" if pairs else ""
             print(f"| {seq.name} | ratio geoexplore / ORB-SLAM3 (first row) | | | | "
-                  f"{first_fps[seq.name] / med['fps']:.2f} x{paired} | | {first_ate[seq.name] / med['ate']:.2f} x "
-                  "| | | |")
+                  f"{ratio_fps:.2f} x{paired} | | {ratio_ate:.2f} x | | | |")
         else:
             print(f"| {seq.name} | ORB-SLAM3 | - | threads | 1.0 | not run (no --peer-python); the peer's README "
                   "reports 87 FPS at 640x360, 99.6 % tracked, 1.4 cm on a 30 m loop | | | | | |")

@@ -244,9 +244,9 @@ class SlamConfig:
         ``mapping.ba_lag_frames`` > 0. Where it runs does not change the result, only the time it takes.
     cv_threads : int or None
         OpenCV threads of the tracking process (``cv2.setNumThreads``, process-wide; 0 runs OpenCV
-        serially, like 1). None: while
-        the BA worker runs, one fewer than the cores this process may use (at least 1), so OpenCV's
-        thread pool does not take the worker's core; without the worker, OpenCV is left as it is.
+        serially, like 1). None: while the BA worker runs, one fewer than the cores this process may
+        use (at least 1), so OpenCV's thread pool does not take the worker's core; without the
+        worker, OpenCV is left as it is.
         With 2 threads on 2 cores the quick maze ran at 27.5 instead of 32.4 FPS, a BA in the worker
         took 72.6 instead of 65.0 ms (medians of 9 alternating pairs; docs/slam.md, Concurrency).
         The result does not depend on it.

@@ -474,14 +474,16 @@ class LocalMapper:
         self.n_keyframes_seen += 1
         run_ba = (self.local_ba and len(self.map.keyframes) > 2
                   and self.n_keyframes_seen % max(self.cfg.ba_every, 1) == 0)
-        if not (run_ba and self.cfg.ba_lag_frames > 0):
+        # A deferred BA's problem reads positions and observations, not the descriptors and normals the
+        # flush updates, so it is submitted first and the update overlaps the BA (which lands later, as before).
+        deferred = run_ba and self.cfg.ba_lag_frames > 0
+        if not deferred:
             self._flush_touched()
         if run_ba:
             self.bundle_adjust(kf)
             ba_ms = self.last_ba_ms
-        # A deferred BA's problem reads positions and observations, not the descriptors and normals this
-        # updates, so it is built first and the update overlaps the BA; it lands later, as before.
-        self._flush_touched()
+        if deferred:
+            self._flush_touched()
         kf_culled = self.cull_keyframes(kf) if len(self.map.keyframes) > 3 else 0
         return {"culled_points": culled, "created_points": created, "fused": fused, "ba_ms": ba_ms,
                 "culled_keyframes": kf_culled}
