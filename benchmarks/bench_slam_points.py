@@ -41,13 +41,13 @@ def _online_alignment(gt, stamps, T_world_cam):
     return res.alignment, res.stats.rmse
 
 
-def _median_cm(points, alignment, tree):
+def _median_cm(points, alignment, tree, model):
     from geoexplore.eval.cloud import cloud_accuracy
 
-    return 100.0 * cloud_accuracy(points, alignment=alignment, tree=tree).stats.median
+    return 100.0 * cloud_accuracy(points, alignment=alignment, tree=tree, model=model).stats.median
 
 
-def run_geoexplore(seq_dir: Path, tree, gt):
+def run_geoexplore(seq_dir: Path, tree, gt, model):
     """Final-map and per-frame-pooled medians (cm), ATE of both trajectories (cm), point counts."""
     from geoexplore.eval.ape import ape
     from geoexplore.io.sequences import open_sequence
@@ -69,12 +69,12 @@ def run_geoexplore(seq_dir: Path, tree, gt):
     online_S, online_ate = _online_alignment(gt, stamps, poses)
     P = np.concatenate(pooled)
     M = slam.map_points()
-    return {"final_cm": _median_cm(M, final.alignment, tree), "final_n": len(M),
-            "pooled_cm": _median_cm(P, online_S, tree), "pooled_n": len(P),
+    return {"final_cm": _median_cm(M, final.alignment, tree, model), "final_n": len(M),
+            "pooled_cm": _median_cm(P, online_S, tree, model), "pooled_n": len(P),
             "ate_cm": 100 * final.stats.rmse, "online_ate_cm": 100 * online_ate}
 
 
-def run_peer(seq_dir: Path, tree, gt, args, work: Path):
+def run_peer(seq_dir: Path, tree, gt, args, work: Path, model):
     out = work / f"{seq_dir.name}_peer.npz"
     cmd = [args.peer_python, str(HERE / "_peer_points.py"), "--peer-dir", str(args.peer_dir), "--seq", str(seq_dir),
            "--settings", str(args.peer_settings), "--vocab", str(args.peer_vocab), "--out", str(out)]
@@ -83,7 +83,7 @@ def run_peer(seq_dir: Path, tree, gt, args, work: Path):
     if len(d["stamps"]) < 3 or len(d["points"]) == 0:
         return None
     S, ate = _online_alignment(gt, d["stamps"], d["T_world_cam"])
-    return {"pooled_cm": _median_cm(d["points"].astype(np.float64), S, tree), "pooled_n": len(d["points"]),
+    return {"pooled_cm": _median_cm(d["points"].astype(np.float64), S, tree, model), "pooled_n": len(d["points"]),
             "online_ate_cm": 100 * ate}
 
 
@@ -94,6 +94,9 @@ def main(argv=None) -> int:
     ap.add_argument("--peer-vocab", default=None)
     ap.add_argument("--peer-dir", default=str(PEER_DIR))
     ap.add_argument("--peer-settings", default=str(PEER_DIR / "settings" / "synth640.yaml"))
+    ap.add_argument("--cloud-model", choices=("nn", "plane"), default="plane",
+                    help="distance to the nearest ground-truth point, or to its local plane (default: the "
+                         "simulator's sampled cloud is sparse; docs/evaluation.md)")
     ap.add_argument("--work", default=None, help="where the peer's per-frame points go (default: a temporary dir)")
     args = ap.parse_args(argv)
     from geoexplore.eval.cloud import build_gt_index
@@ -113,14 +116,15 @@ def main(argv=None) -> int:
         tree = build_gt_index(np.asarray(getattr(g, "points", g[0] if isinstance(g, tuple) else g)))
         gt = open_sequence(seq_dir).groundtruth_cam
         print(f"[points] {seq_dir.name}: geoexplore", file=sys.stderr, flush=True)
-        ours = run_geoexplore(seq_dir, tree, gt)
+        ours = run_geoexplore(seq_dir, tree, gt, args.cloud_model)
         peer = None
         if args.peer_python and args.peer_vocab:
             print(f"[points] {seq_dir.name}: ORB-SLAM3", file=sys.stderr, flush=True)
-            peer = run_peer(seq_dir, tree, gt, args, work)
+            peer = run_peer(seq_dir, tree, gt, args, work, args.cloud_model)
         rows.append((seq_dir.name, ours, peer))
 
-    print(machine_line() + "\n")
+    print(machine_line())
+    print(f"cloud distances: {args.cloud_model} model (geoexplore.eval.cloud)\n")
     print("| sequence | geoexplore final map, median cm (points) | geoexplore per-frame pooled, median cm | "
           "ORB-SLAM3 per-frame pooled, median cm | pooled ratio geoexplore / ORB-SLAM3 | ATE final / online cm "
           "(geoexplore) | online ATE cm (ORB-SLAM3) |")

@@ -110,12 +110,17 @@ def run_geoexplore(seq, images, out: Path, seed: int, downscale: float = 1.0, pr
 
 
 def evaluate(gt_tum: Path, ests: list, out: Path, gt_cloud: Path | None = None, clouds=()) -> dict:
-    """The evaluation toolkit over several estimates; returns {estimate file: (ape rmse, cloud median)}."""
+    """The evaluation toolkit over several estimates; returns its results.json.
+
+    Clouds are measured with the local-plane model: the simulator's 200k-point ``gt_cloud.ply``
+    leaves up to 6 cm between samples, which the nearest-point distance would report as error
+    (docs/evaluation.md).
+    """
     from geoexplore.eval.config import EvalConfig
     from geoexplore.eval.evaluate import evaluate_files
     from geoexplore.eval.report import write_report
 
-    rep = evaluate_files(gt_tum, [str(e) for e in ests], EvalConfig(align="sim3", max_diff=0.02),
+    rep = evaluate_files(gt_tum, [str(e) for e in ests], EvalConfig(align="sim3", max_diff=0.02, cloud_model="plane"),
                          gt_cloud_path=gt_cloud, est_cloud_paths=[str(c) for c in clouds], sort=True)
     write_report(rep, out, plots=True, overwrite=True)
     res = json.loads((out / "results.json").read_text())
@@ -337,7 +342,8 @@ def _document(args, grid, runs, rows, tracked_rows, fig_links, f14, img, to_mark
         lines += [f"- `{name}`: {why}" for name, why in failures]
     lines += ["", "## Tables 2 and 3 (median over runs)", "",
               "APE = ATE RMSE after Sim(3) over all tracked frames (evaluation toolkit); points = map points; "
-              "cloud error = median distance of the map points to the ground-truth cloud after the trajectory's "
+              "cloud error = median distance of the map points to the ground-truth cloud's local planes "
+              "(`--cloud-model plane`: the sampled cloud is sparse) after the trajectory's "
               "Sim(3) (geoexplore only: the peer runner writes no map); FPS = frames after initialisation / wall "
               "time of their processing, frames preloaded.", "", to_markdown(rows),
               "", "Per run: fraction of frames tracked after initialisation, loops closed, FPS, process CPU time "

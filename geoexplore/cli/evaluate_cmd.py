@@ -7,6 +7,7 @@ import sys
 
 ALIGN_CHOICES = ("sim3", "se3", "scale", "none")
 FORMAT_CHOICES = ("auto", "tum", "euroc", "kitti")
+CLOUD_MODEL_CHOICES = ("nn", "plane")  # geoexplore.eval.cloud.CLOUD_MODELS, without importing numpy
 
 
 def add_parser(sub):
@@ -34,6 +35,9 @@ def add_parser(sub):
     p.add_argument("--sample", type=int, default=None, metavar="N",
                    help="evaluate only N random cloud points (the thesis' protocol)")
     p.add_argument("--seed", type=int, default=0, metavar="S", help="seed for --sample (default 0)")
+    p.add_argument("--cloud-model", choices=CLOUD_MODEL_CHOICES, default="nn",
+                   help="cloud distance: nn, to the nearest ground-truth point (the thesis', default); plane, "
+                        "to the local plane of the nearest ones (CloudCompare's local model), for sparse ground truth")
     p.add_argument("--plots", action="store_true", help="write the thesis-style PNG plots to --out")
     p.add_argument("--out", default=None, metavar="DIR",
                    help="write results.json, results.md, summary.csv, per_estimate.csv (and plots) here")
@@ -121,7 +125,7 @@ def run(args) -> int:
     if args.sample is not None and args.gt_cloud is None:
         raise EvaluationError("--sample applies to clouds: it needs --gt-cloud and --est-cloud")
     config = EvalConfig(align=args.align, n_align=args.n_align, max_diff=args.max_diff, offset=args.offset,
-                        sample=args.sample, seed=args.seed)
+                        sample=args.sample, seed=args.seed, cloud_model=args.cloud_model)
     progress = _Progress()
     try:
         report = evaluate_files(args.gt, args.est, config, fmt=args.format, gt_cloud_path=args.gt_cloud,

@@ -81,7 +81,7 @@ def _evaluate(seq, run, seq_dir):
 
     from geoexplore.errors import EvaluationError
     from geoexplore.eval.ape import ape
-    from geoexplore.eval.cloud import cloud_accuracy
+    from geoexplore.eval.cloud import build_gt_index, cloud_accuracy
     from geoexplore.io.ply import read_ply
 
     gt = seq.groundtruth_cam  # EuRoC: T_world_body @ T_body_cam; TUM: already the camera
@@ -96,8 +96,12 @@ def _evaluate(seq, run, seq_dir):
     if not gt_cloud.is_file() and seq.root is not None:
         gt_cloud = Path(seq.root) / "gt_cloud.ply"
     if gt_cloud.is_file() and len(run.map_points):
-        acc = cloud_accuracy(run.map_points, read_ply(gt_cloud), alignment=res.alignment)
-        out["cloud"] = acc.as_dict()
+        # both models: the thesis' nearest point, and the local plane, which a simulator's sampled
+        # cloud needs (200k points leave centimetres between samples; docs/evaluation.md)
+        tree = build_gt_index(read_ply(gt_cloud), str(gt_cloud))
+        out["cloud"] = cloud_accuracy(run.map_points, alignment=res.alignment, tree=tree).as_dict()
+        out["cloud_plane"] = cloud_accuracy(run.map_points, alignment=res.alignment, tree=tree,
+                                            model="plane").as_dict()
     return out
 
 
@@ -168,6 +172,8 @@ def run(args) -> int:
         line = f"ATE (Sim3) RMSE {a['rmse']:.4f} m over {a['n_matched']} poses " \
                f"({evaluation['ate_rmse_percent_of_path']:.2f}% of {evaluation['path_length_m']:.2f} m)"
         if "cloud" in evaluation:
-            line += f"; map points median distance to GT cloud {evaluation['cloud']['median']:.4f} m"
+            c, cp = evaluation["cloud"], evaluation["cloud_plane"]
+            line += (f"; map points' median distance to the GT cloud {c['median']:.4f} m (nearest point; "
+                     f"GT spacing {c['gt_spacing']:.4f} m), {cp['median']:.4f} m to its local planes")
         print(line)
     return 0

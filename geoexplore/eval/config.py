@@ -6,6 +6,7 @@ import numpy as np
 
 from geoexplore.errors import EvaluationError
 from geoexplore.eval.alignment import ALIGN_MODES
+from geoexplore.eval.cloud import CLOUD_MODELS
 
 
 @dataclass(frozen=True)
@@ -22,6 +23,10 @@ class EvalConfig:
     sample : int or None
         Evaluate only this many cloud points (seeded), the thesis' protocol.
     seed : int
+    cloud_model : {"nn", "plane"}
+        Distance of a map point to the ground-truth cloud: to its nearest point (the thesis'), or
+        to the local plane of its nearest points, for sparse ground truth
+        (:mod:`geoexplore.eval.cloud`).
     """
 
     align: str = "sim3"
@@ -30,6 +35,7 @@ class EvalConfig:
     offset: float = 0.0
     sample: int | None = None
     seed: int = 0
+    cloud_model: str = "nn"
 
     def __post_init__(self):
         if self.n_align == -1:  # evo's "all poses"
@@ -44,3 +50,5 @@ class EvalConfig:
             raise EvaluationError(f"--offset must be finite, got {self.offset}")
         if self.sample is not None and (int(self.sample) != self.sample or self.sample < 1):
             raise EvaluationError(f"--sample must be a positive integer, got {self.sample}")
+        if self.cloud_model not in CLOUD_MODELS:
+            raise EvaluationError(f"--cloud-model must be one of {', '.join(CLOUD_MODELS)}, got {self.cloud_model!r}")

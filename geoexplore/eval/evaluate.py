@@ -100,7 +100,7 @@ def evaluate(gt: Trajectory, estimates: Sequence[Estimate], config: EvalConfig |
             cloud = cloud_accuracy(
                 e.cloud, alignment=a.alignment, sample=config.sample, seed=config.seed, tree=tree,
                 progress=None if progress is None else (lambda d, _t, b=base: progress(b + d, total)),
-                name=e.cloud_source or f"{e.name} cloud")
+                name=e.cloud_source or f"{e.name} cloud", model=config.cloud_model)
             done += n_cloud(e)
         speed = None
         if e.timing is not None:

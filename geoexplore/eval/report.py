@@ -14,7 +14,7 @@ import numpy as np
 
 from geoexplore.errors import EvaluationError
 from geoexplore.eval.ape import ApeResult
-from geoexplore.eval.cloud import CloudAccuracy
+from geoexplore.eval.cloud import CLOUD_MODEL_NAMES, CloudAccuracy
 from geoexplore.eval.config import EvalConfig
 from geoexplore.eval.speed import SpeedStats
 from geoexplore.eval.tables import RunRecord, summarize_runs, to_csv, to_markdown
@@ -100,6 +100,10 @@ class EvaluationReport:
         fmt = [(lambda v, w: v.ljust(w)) if i == 0 else (lambda v, w: v.rjust(w)) for i in range(len(cols))]
         lines = [head, "APE (translation) in metres:", "  ".join(f(c_, w) for f, c_, w in zip(fmt, cols, widths))]
         lines += ["  ".join(f(v, w) for f, v, w in zip(fmt, row, widths)) for row in rows]
+        if with_cloud:
+            spacing = next(r.cloud.gt_spacing for r in self.results if r.cloud is not None)
+            lines.append(f"cloud distances: {CLOUD_MODEL_NAMES[c.cloud_model]}; ground-truth spacing "
+                         f"{spacing:.4f} m (a perfect map's nearest-point median is about this)")
         return "\n".join(lines) + "\n"
 
     def per_estimate_csv(self) -> str:
@@ -109,14 +113,14 @@ class EvaluationReport:
         buf = io.StringIO()
         w = csv.writer(buf, lineterminator="\n")
         keys = ["rmse", "mean", "median", "std", "min", "max", "sse"]
-        ckeys = ["n_points", "median", "mean", "rmse", "std", "min", "max"]
+        ckeys = ["n_points", "median", "mean", "rmse", "std", "min", "max", "model", "gt_spacing"]
         w.writerow(["name", "method", "run", "n_matched", *[f"ape_{k}" for k in keys], "scale",
                     *[f"cloud_{k}" for k in ckeys], "time_s", "fps"])
         for r in self.results:
             s = r.ape.stats.as_dict()
             cl = r.cloud.as_dict() if r.cloud is not None else {}
             w.writerow([r.name, r.method, r.run, r.ape.n_matched, *[repr(s[k]) for k in keys],
-                        repr(r.ape.alignment.s), *[repr(cl[k]) if k in cl else "" for k in ckeys],
+                        repr(r.ape.alignment.s), *[_csv_cell(cl.get(k)) for k in ckeys],
                         "" if r.speed is None else repr(r.speed.total_time_s),
                         "" if r.speed is None else repr(r.speed.fps)])
         return buf.getvalue()
@@ -185,3 +189,8 @@ def write_report(report: EvaluationReport, out_dir, plots: bool = True, overwrit
         for name, data in files.items():
             (tmp / name).write_bytes(data)
     return out
+
+
+def _csv_cell(v) -> str:
+    """A CSV cell: numbers exactly (``repr``), text as it is, missing as empty."""
+    return "" if v is None else v if isinstance(v, str) else repr(v)

@@ -59,7 +59,8 @@ def test_json_contract_and_evo_agreement(tmp_path, capsys):
     assert set(r["ape"]) == {"rmse", "mean", "median", "std", "min", "max", "sse", "n_matched"}
     assert set(r["alignment"]) == {"scale", "rotation", "translation"}
     assert np.shape(r["alignment"]["rotation"]) == (3, 3) and np.shape(r["alignment"]["translation"]) == (3,)
-    assert set(r["cloud"]) == {"n_points", "median", "mean", "rmse", "std", "min", "max"}
+    assert set(r["cloud"]) == {"n_points", "median", "mean", "rmse", "std", "min", "max", "model", "gt_spacing"}
+    assert r["cloud"]["model"] == "nn" and r["cloud"]["gt_spacing"] > 0
     assert r["cloud"]["n_points"] == 800 and r["cloud"]["median"] < 0.03
     assert r["alignment"]["scale"] == pytest.approx(1 / S.s, rel=1e-2)
 
@@ -340,3 +341,18 @@ def test_kitti_pair(tmp_path, capsys):
     (tmp_path / "tum").mkdir()
     code, _, err = run_cli(capsys, tmp_path / "gt.txt", make_pair(tmp_path / "tum", n=20)[1], "--json")
     assert code == 1 and "KITTI" in err
+
+
+def test_cloud_model_plane(tmp_path, capsys):
+    gt, est, S = make_pair(tmp_path)
+    gtc, estc = write_clouds(tmp_path, S)
+    args = (gt, est, "--gt-cloud", gtc, "--est-cloud", estc)
+    nn = json.loads(run_cli(capsys, *args, "--json")[1])["results"][0]["cloud"]
+    plane = json.loads(run_cli(capsys, *args, "--json", "--cloud-model", "plane")[1])["results"][0]["cloud"]
+    assert (nn["model"], plane["model"]) == ("nn", "plane") and nn["gt_spacing"] == plane["gt_spacing"]
+    assert plane["median"] <= nn["median"]
+    code, out, _ = run_cli(capsys, *args, "--cloud-model", "plane")
+    assert code == 0 and "cloud distances: distance to the local plane of the 6 nearest" in out
+    with pytest.raises(SystemExit):  # argparse's one-line usage error
+        run_cli(capsys, *args, "--cloud-model", "mesh")
+    assert "--cloud-model: invalid choice: 'mesh'" in capsys.readouterr().err

@@ -9,6 +9,7 @@ import pytest
 from geoexplore.cli.main import main
 from geoexplore.geometry import ARDRONE_FRONT, Trajectory
 from geoexplore.geometry.transforms import T_BODY_CAM, invert
+from geoexplore.io import write_ply
 
 pytest.importorskip("gtsam")
 
@@ -53,7 +54,11 @@ def _render_orbit(n_frames):
 @pytest.fixture(scope="module")
 def room_seq(tmp_path_factory):
     stamps, imgs, poses = _render_orbit(50)
-    return _write_sequence(tmp_path_factory.mktemp("room") / "seq", imgs, stamps, poses)
+    seq = _write_sequence(tmp_path_factory.mktemp("room") / "seq", imgs, stamps, poses)
+    from geoexplore.sim.world import load_world
+
+    write_ply(seq / "gt_cloud.ply", load_world("room").ground_truth_cloud(200_000))  # as `sim record` writes it
+    return seq
 
 
 @pytest.fixture
@@ -92,7 +97,11 @@ def test_outputs_and_evaluate(room_seq, tmp_path, capsys):
     assert len(lines) == 51
     ev = json.loads((out / "evaluation.json").read_text())
     assert ev["ate"]["ape"]["rmse"] < 0.05
-    assert "ATE (Sim3) RMSE" in capsys.readouterr().out
+    nn, plane = ev["cloud"], ev["cloud_plane"]
+    assert (nn["model"], plane["model"]) == ("nn", "plane") and nn["n_points"] == plane["n_points"] > 0
+    assert plane["median"] < nn["median"] and 0.005 < nn["gt_spacing"] < 0.05
+    printed = capsys.readouterr().out
+    assert "ATE (Sim3) RMSE" in printed and "to its local planes" in printed
 
 
 @pytest.mark.parametrize("flag", ["--no-prefetch", "--no-ba-worker"])

@@ -46,4 +46,4 @@ def test_testworld_v101_meets_issue_targets(testworld_sequence, tmp_path):
     after = stats["frames"] - init - 1
     assert (stats["tracked"] - 1) / after >= 0.95
     assert ev["ate_rmse_percent_of_path"] <= 1.0
-    assert ev["cloud"]["median"] <= 0.05
+    assert ev["cloud_plane"]["median"] <= 0.05  # the sampled cloud is 16 cm between points here: local planes
