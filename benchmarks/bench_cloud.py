@@ -70,6 +70,14 @@ def main() -> int:
                 raise SystemExit(proc.stderr)
         res = json.loads(proc.stdout)["results"][0]
         cloud, al = res["cloud"], res["alignment"]
+        plane_times = []
+        for _ in range(args.repeats):  # the local-plane model: 6 neighbours and a plane fit per point
+            t0 = time.perf_counter()
+            pproc = subprocess.run(cmd + ["--cloud-model", "plane"], capture_output=True, text=True, check=False)
+            plane_times.append(time.perf_counter() - t0)
+            if pproc.returncode != 0:
+                raise SystemExit(pproc.stderr)
+        plane = json.loads(pproc.stdout)["results"][0]["cloud"]
 
         # plain reference: default cKDTree, one query, same alignment
         t0 = time.perf_counter()
@@ -92,11 +100,13 @@ def main() -> int:
     print("|---|---:|---:|")
     print(f"| whole process `geoexplore evaluate ... --gt-cloud --est-cloud --json` | {med:.2f} | <= 15 |")
     print(f"| fastest run | {min(times):.2f} | |")
+    print(f"| the same with `--cloud-model plane` | {statistics.median(plane_times):.2f} | <= 15 |")
     print(f"| plain reference in-process: `cKDTree(gt).query(aligned, workers=-1)` (files in memory) | "
           f"{ref_time:.2f} | |")
     print(f"\nmedian distance {cloud['median'] * 1000:.2f} mm (noise 20 mm per axis), "
-          f"equal to the plain cKDTree reference: {equal}")
-    return 0 if equal and med <= 15 else 1
+          f"equal to the plain cKDTree reference: {equal}; local planes {plane['median'] * 1000:.2f} mm "
+          f"(ground-truth spacing {cloud['gt_spacing'] * 1000:.2f} mm)")
+    return 0 if equal and med <= 15 and statistics.median(plane_times) <= 15 else 1
 
 
 if __name__ == "__main__":
