@@ -9,7 +9,9 @@ seeded run is reproducible with or without the worker.
 
 The worker process is shared by every :class:`BundleAdjustRunner` of the interpreter (tests
 and the exploration loop build many ``Slam`` objects; one spawn serves them all). It is
-started when the first ``Slam`` that uses it is made, and stopped at exit.
+started when the first ``Slam`` that uses it is made, and stopped at exit. The global BA of a
+loop closure (:mod:`geoexplore.slam.global_ba`) has a worker of its own (``pool="global"``):
+queued in front of the local BAs, its second of work would hold them, and so tracking, back.
 """
 
 import atexit
@@ -26,6 +28,8 @@ from geoexplore.slam._spawn import spawn_pool
 log = logging.getLogger(__name__)
 
 _POOL: dict = {}  # "pool": the shared executor, "failed": True once a start failed
+_GLOBAL_POOL: dict = {}  # the same for the global BA's worker
+_POOLS = {"local": _POOL, "global": _GLOBAL_POOL}
 
 
 @dataclass(frozen=True)
@@ -107,26 +111,29 @@ def _init_worker() -> None:
     backend._gtsam()  # import GTSAM once, at start-up, not inside the first BA
 
 
-def _shared_pool():
-    """The interpreter's BA worker, started on first use; None where processes cannot start."""
-    if _POOL.get("failed"):
+def _shared_pool(name: str = "local"):
+    """The interpreter's BA worker ``name`` ("local" or "global"), started on first use; None where
+    processes cannot start."""
+    state = _POOLS[name]
+    if state.get("failed"):
         return None
-    pool = _POOL.get("pool")
+    pool = state.get("pool")
     if pool is None:
         try:
-            pool, _POOL["warm"] = spawn_pool(first=(_init_worker, ()))  # GTSAM imported at start-up
+            pool, state["warm"] = spawn_pool(first=(_init_worker, ()))  # GTSAM imported at start-up
         except (OSError, PermissionError, NotImplementedError, BrokenProcessPool) as exc:
-            log.warning("local BA worker unavailable (%s); bundle adjustment runs in the tracking process", exc)
-            _POOL["failed"] = True
+            log.warning("%s BA worker unavailable (%s); bundle adjustment runs in the tracking process", name, exc)
+            state["failed"] = True
             return None
-        _POOL["pool"] = pool
-        atexit.register(_shutdown_pool)
+        state["pool"] = pool
+        atexit.register(_shutdown_pool, name)
     return pool
 
 
-def _shutdown_pool() -> None:
-    _POOL.pop("warm", None)
-    pool = _POOL.pop("pool", None)
+def _shutdown_pool(name: str = "local") -> None:
+    state = _POOLS[name]
+    state.pop("warm", None)
+    pool = state.pop("pool", None)
     if pool is not None:
         pool.shutdown(wait=False, cancel_futures=True)
 
@@ -137,46 +144,64 @@ class BundleAdjustRunner:
     Parameters
     ----------
     worker : bool
-        False solves every problem in the caller, at :meth:`submit`.
+        False solves every problem in the caller, at :meth:`submit` (or, with ``inline_at_result``,
+        at :meth:`result`).
+    pool : {"local", "global"}
+        Which shared worker process: local BA's, or the global BA's own.
+    solver : callable(problem) -> BASolution
+        A pure function of the problem (module level, so the worker can unpickle it): :func:`solve`
+        for :class:`BAProblem`, :func:`geoexplore.slam.global_ba.solve` for a global BA.
+    inline_at_result : bool
+        Without a worker, solve when the solution is asked for instead of at submission: a
+        deferred global BA then stalls the frame that applies it, not the loop's.
 
     Both ways give the same :class:`BASolution` for the same problem; if the worker dies
     or cannot start, the runner falls back to inline solving with a warning.
     """
 
-    def __init__(self, worker: bool = True):
+    def __init__(self, worker: bool = True, pool: str = "local", solver=None, inline_at_result: bool = False):
+        if pool not in _POOLS:
+            raise ValueError(f"pool must be one of {sorted(_POOLS)}, got {pool!r}")
         self.worker = bool(worker)
+        self.pool = pool
+        self.solver = solver if solver is not None else solve
+        self.inline_at_result = bool(inline_at_result)
         self.solved = 0  # problems whose solution was taken with result()
         self.solved_in_worker = 0
         self.solve_ms = 0.0  # their optimisation time, summed, where they ran
 
     def start(self) -> None:
         """Boot the worker now (spawn and GTSAM import take ~1 s), so the first BA does not wait for it."""
-        if self.worker and _shared_pool() is None:
+        if self.worker and _shared_pool(self.pool) is None:
             self.worker = False  # it could not start: every problem is solved inline
 
     def submit(self, problem: BAProblem) -> Future:
         """Start solving ``problem``; the returned future's ``result()`` is its :class:`BASolution`."""
-        pool = _shared_pool() if self.worker else None
+        pool = _shared_pool(self.pool) if self.worker else None
         if pool is not None:
             try:
-                fut = pool.submit(solve, problem)
+                fut = pool.submit(self.solver, problem)
                 fut.problem = problem  # kept to solve inline if the worker dies
                 fut.in_worker = True
                 return fut
             except (BrokenProcessPool, RuntimeError) as exc:
                 self._worker_failed(exc)
         fut = Future()
-        fut.set_result(solve(problem))
+        fut.problem = problem
+        if not self.inline_at_result:
+            fut.set_result(self.solver(problem))
         return fut
 
     def result(self, fut: Future) -> BASolution:
         """The solution of a submitted problem (waits for the worker)."""
         in_worker = getattr(fut, "in_worker", False)
+        if not in_worker and not fut.done():  # inline_at_result: solved now, where it is applied
+            fut.set_result(self.solver(fut.problem))
         try:
             sol = fut.result()
         except BrokenProcessPool as exc:
             self._worker_failed(exc)
-            sol, in_worker = solve(fut.problem), False
+            sol, in_worker = self.solver(fut.problem), False
         self.solved += 1
         self.solved_in_worker += int(in_worker)
         self.solve_ms += sol.time_ms
@@ -188,7 +213,7 @@ class BundleAdjustRunner:
                 "solve_ms_mean": self.solve_ms / self.solved if self.solved else None}
 
     def _worker_failed(self, exc) -> None:
-        log.warning("local BA worker failed (%s); bundle adjustment runs in the tracking process", exc)
-        _shutdown_pool()
-        _POOL["failed"] = True
+        log.warning("%s BA worker failed (%s); bundle adjustment runs in the tracking process", self.pool, exc)
+        _shutdown_pool(self.pool)
+        _POOLS[self.pool]["failed"] = True
         self.worker = False

@@ -223,6 +223,55 @@ class MappingConfig:
 
 
 @dataclass(frozen=True)
+class LoopConfig:
+    """Loop-closing settings (ORB-SLAM's values; :class:`~geoexplore.slam.loop_closing.LoopCloser`).
+
+    Attributes
+    ----------
+    min_keyframes : int
+        No detection before the map has this many keyframes, or within this many keyframes of the last loop (10).
+    consistency : int
+        Consecutive consistent candidate groups needed (3).
+    min_bow_matches : int
+        BoW matches needed to try a Sim(3) with a candidate (20).
+    min_sim3_inliers : int
+        Sim(3) RANSAC inliers (20).
+    min_total_matches : int
+        Matched loop points after the projection search (40).
+    essential_min_weight : int
+        Covisibility edges kept in the essential graph (100 shared points).
+    pose_graph_iterations, global_ba_iterations : int
+        20 and 3. ORB-SLAM runs 10 GBA iterations; on the room orbit's loop (75 keyframes, 39 158
+        observations) 3 iterations reach the same reprojection RMS as 10 (0.9202 vs 0.9200 px) in
+        0.93 s instead of 1.64 s (docs/benchmarks/slam.md), so the result lands sooner.
+    global_ba : bool
+        Run a global BA after the pose graph.
+    global_ba_lag_frames : int
+        Let tracking go on while the global BA runs, as ORB-SLAM's GBA thread does: the GBA
+        submitted at a loop is applied before the frame ``global_ba_lag_frames`` later is tracked
+        (or earlier, at the next loop, a merge, a save or the end), waiting for it if it is not
+        done; keyframes and points made meanwhile move with their parent and reference keyframe
+        (:mod:`geoexplore.slam.global_ba`). Fixed by frame count, not the clock, so a run stays
+        reproducible; ``SlamConfig.ba_worker`` solves it in a worker process of its own. 0 runs
+        it synchronously at the loop (the behaviour before, bit for bit).
+    seed : int
+        Seeds the Sim(3) RANSAC (the system sets it from ``SlamConfig.seed``).
+    """
+
+    min_keyframes: int = 10
+    consistency: int = 3
+    min_bow_matches: int = 20
+    min_sim3_inliers: int = 20
+    min_total_matches: int = 40
+    essential_min_weight: int = 100
+    pose_graph_iterations: int = 20
+    global_ba: bool = True
+    global_ba_iterations: int = 3
+    global_ba_lag_frames: int = 40
+    seed: int = 0
+
+
+@dataclass(frozen=True)
 class SlamConfig:
     """Everything the :class:`~geoexplore.slam.system.Slam` needs.
 
@@ -239,9 +288,12 @@ class SlamConfig:
     localization_only : bool
         Track against a loaded, frozen map (:meth:`Slam.load_map`): relocalise, then track, but never
         initialise, insert keyframes or create points (ORB-SLAM's localisation mode).
+    loop : LoopConfig
+        Loop closing (its ``seed`` is replaced by ``seed`` above).
     ba_worker : bool
         Solve local BA in a worker process (:mod:`geoexplore.slam.ba_worker`), beside tracking when
-        ``mapping.ba_lag_frames`` > 0. Where it runs does not change the result, only the time it takes.
+        ``mapping.ba_lag_frames`` > 0, and the global BA of a loop in another when
+        ``loop.global_ba_lag_frames`` > 0. Where they run does not change the result, only the time it takes.
     cv_threads : int or None
         OpenCV threads of the tracking process (``cv2.setNumThreads``, process-wide; 0 runs OpenCV
         serially, like 1). None: while the BA worker runs, one fewer than the cores this process may
@@ -256,6 +308,7 @@ class SlamConfig:
     init: InitConfig = field(default_factory=InitConfig)
     tracking: TrackingConfig = field(default_factory=TrackingConfig)
     mapping: MappingConfig = field(default_factory=MappingConfig)
+    loop: LoopConfig = field(default_factory=LoopConfig)
     seed: int = 0
     local_ba: bool = True
     loop_closing: bool = True

@@ -19,8 +19,11 @@ For every new keyframe (after local mapping), :meth:`LoopCloser.process`:
 4. **Essential graph.** :func:`~geoexplore.slam.backend.pose_graph_sim3` over the
    spanning tree, covisibility edges with >= 100 shared points, previous loop edges
    and the new loop connections; every map point follows its reference keyframe.
-5. **Global BA** (:func:`~geoexplore.slam.backend.global_bundle_adjust`), synchronous
-   here (ORB-SLAM runs it in a thread), optional.
+5. **Global BA** (:mod:`~geoexplore.slam.global_ba`), optional. With
+   ``LoopConfig.global_ba_lag_frames`` > 0 it is solved beside tracking (ORB-SLAM runs it in a
+   thread) and applied that many frames later by :meth:`LoopCloser.tick`, or earlier by
+   :meth:`LoopCloser.sync`; keyframes and points made meanwhile move with their spanning-tree
+   parent and reference keyframe. With 0 it runs at the loop.
 
 The map is the one of :mod:`geoexplore.slam.map`; the loop closer keeps its own
 state (database, consistency groups, loop edges) and changes the map only through
@@ -37,51 +40,15 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from geoexplore.geometry import Sim3
-from geoexplore.slam import backend
+from geoexplore.slam import backend, global_ba
+from geoexplore.slam.ba_worker import BundleAdjustRunner
 from geoexplore.slam.bow import KeyframeDatabase, Vocabulary, match_by_bow
+from geoexplore.slam.config import LoopConfig
 from geoexplore.slam.sim3_solver import estimate_sim3
 
+__all__ = ["LoopCloser", "LoopConfig", "LoopDetector", "LoopResult"]
+
 log = logging.getLogger(__name__)
-
-
-@dataclass(frozen=True)
-class LoopConfig:
-    """Loop-closing settings (ORB-SLAM's values).
-
-    Attributes
-    ----------
-    min_keyframes : int
-        No detection before the map has this many keyframes, or within this many keyframes of the last loop (10).
-    consistency : int
-        Consecutive consistent candidate groups needed (3).
-    min_bow_matches : int
-        BoW matches needed to try a Sim(3) with a candidate (20).
-    min_sim3_inliers : int
-        Sim(3) RANSAC inliers (20).
-    min_total_matches : int
-        Matched loop points after the projection search (40).
-    essential_min_weight : int
-        Covisibility edges kept in the essential graph (100 shared points).
-    pose_graph_iterations, global_ba_iterations : int
-        20 and 3. ORB-SLAM runs 10 GBA iterations; here GBA runs synchronously, and on the room orbit's
-        loop (75 keyframes, 39 158 observations) 3 iterations reach the same reprojection RMS as 10
-        (0.9202 vs 0.9200 px) in 0.93 s instead of 1.64 s (docs/benchmarks/slam.md).
-    global_ba : bool
-        Run a global BA after the pose graph.
-    seed : int
-        Seeds the Sim(3) RANSAC.
-    """
-
-    min_keyframes: int = 10
-    consistency: int = 3
-    min_bow_matches: int = 20
-    min_sim3_inliers: int = 20
-    min_total_matches: int = 40
-    essential_min_weight: int = 100
-    pose_graph_iterations: int = 20
-    global_ba: bool = True
-    global_ba_iterations: int = 3
-    seed: int = 0
 
 
 @dataclass(frozen=True)
@@ -189,19 +156,26 @@ class LoopCloser:
     map_ : Map
     K : (3, 3)
         Camera matrix of the undistorted keypoints.
-    config : LoopConfig
+    config : LoopConfig, optional
     vocabulary : Vocabulary, optional
         Default: the vocabulary shipped with geoexplore.
     parent_of : callable(kf_id) -> int or None, optional
         Spanning-tree parent of a keyframe (the system's); default: the older
         covisible keyframe sharing the most points.
+    gba_runner : BundleAdjustRunner, optional
+        Where a deferred global BA (``config.global_ba_lag_frames`` > 0) is solved; default:
+        in this process, when it is applied.
     """
 
-    def __init__(self, map_, K, config: LoopConfig = LoopConfig(), vocabulary: Vocabulary | None = None,
-                 parent_of: Callable[[int], int | None] | None = None):
+    def __init__(self, map_, K, config: LoopConfig | None = None, vocabulary: Vocabulary | None = None,
+                 parent_of: Callable[[int], int | None] | None = None, gba_runner: BundleAdjustRunner | None = None):
         self.map = map_
+        self.gba_runner = gba_runner if gba_runner is not None else BundleAdjustRunner(
+            worker=False, pool="global", solver=global_ba.solve, inline_at_result=True)
+        self._pending_gba = None  # [future, frames since submission, loop keyframe id] of a deferred GBA
+        self.last_gba: dict = {}  # what the last applied GBA did (counts, ms)
         self.K = np.asarray(K, np.float64)
-        self.config = config
+        self.config = config = config if config is not None else LoopConfig()
         self.database = KeyframeDatabase(vocabulary if vocabulary is not None else Vocabulary.load())
         self.detector = LoopDetector(config.consistency)
         self.parent_of = parent_of
@@ -260,6 +234,9 @@ class LoopCloser:
             if not consistent:
                 return LoopResult(False, kf.id, reason=f"{len(cands)} candidates, none consistent",
                                   timings_ms=timings)
+            # a GBA still in flight lands first: the loop is verified and corrected on the map it made
+            # (ORB-SLAM aborts it instead, which depends on the clock)
+            self.sync()
             t1 = time.perf_counter()
             try:
                 found = self._compute_sim3(kf, fv, consistent)
@@ -465,7 +442,9 @@ class LoopCloser:
                         pg.reason)
         t2 = time.perf_counter()
         out = {"correction": 1e3 * (t1 - t0), "pose_graph": 1e3 * (t2 - t1)}
-        if cfg.global_ba:
+        if cfg.global_ba and cfg.global_ba_lag_frames > 0:
+            out["global_ba"] = self.submit_global_ba(kf.id)
+        elif cfg.global_ba:
             out["global_ba"] = self.global_bundle_adjust(update_points=False)
         t3 = time.perf_counter()
         _update_geometry(m)  # normals and scale ranges after the moves (descriptors do not change)
@@ -514,34 +493,88 @@ class LoopCloser:
                     fused += 1
         return fused
 
+    # --- 5. global BA, now or beside tracking ------------------------------------------------------
     def global_bundle_adjust(self, update_points: bool = True) -> float:
-        """Global BA over the whole map; writes the result back, erases outlier observations; returns ms."""
-        m, K = self.map, self.K
+        """Global BA over the whole map, now; writes the result back, erases outlier observations; returns ms."""
         t0 = time.perf_counter()
-        obs = []
-        for kid, kf in m.keyframes.items():
-            f = kf.features
-            for i in np.flatnonzero(kf.point_ids >= 0).tolist():
-                p = int(kf.point_ids[i])
-                if p in m.points:
-                    obs.append((kid, p, float(f.uv_un[i, 0]), float(f.uv_un[i, 1]), int(f.levels[i])))
-        if not obs:
+        problem = global_ba.build_problem(self.map, self.K, self.config.global_ba_iterations)
+        if problem is None:
             return 0.0
-        pts = {p: m.points[p].xyz for p in {o[1] for o in obs}}
-        poses = {kid: kf.T_cam_world for kid, kf in m.keyframes.items()}
-        oldest = sorted(m.keyframes)[:1]
-        res = backend.global_bundle_adjust(poses, pts, obs, K, fixed_kf_ids=set(oldest),
-                                           iterations=self.config.global_ba_iterations,
-                                           scale_factor=next(iter(m.keyframes.values())).features.scale_factor)
-        if res.ok:
-            for kid, T in res.kf_poses.items():
-                m.keyframes[kid].T_cam_world = T
-            for p, x in res.point_xyz.items():
-                if p in m.points:
-                    m.points[p].xyz = np.asarray(x, np.float64)
-            for kid, p in res.outlier_observations:
-                if p in m.points and kid in m.keyframes:
-                    m.erase_observation(m.points[p], m.keyframes[kid])
-            if update_points:
-                _update_geometry(m)
+        self._apply_gba(global_ba.solve(problem), update_points)
         return 1e3 * (time.perf_counter() - t0)
+
+    def submit_global_ba(self, loop_kf_id: int) -> float:
+        """Start the global BA of the loop at keyframe ``loop_kf_id`` beside tracking; returns ms spent here.
+
+        :meth:`tick` applies it ``global_ba_lag_frames`` frames later (:meth:`sync` sooner).
+        """
+        t0 = time.perf_counter()
+        self.sync()  # one GBA at a time (the next loop's sync already landed the previous one)
+        problem = global_ba.build_problem(self.map, self.K, self.config.global_ba_iterations)
+        if problem is not None:
+            self._pending_gba = [self.gba_runner.submit(problem), 0, int(loop_kf_id)]
+        return 1e3 * (time.perf_counter() - t0)
+
+    @property
+    def busy(self) -> bool:
+        """A deferred global BA has not landed yet."""
+        return self._pending_gba is not None
+
+    def tick(self, local_ba_busy: bool = False) -> bool:
+        """One more frame is about to be tracked: apply the GBA once it is ``global_ba_lag_frames`` old.
+
+        Parameters
+        ----------
+        local_ba_busy : bool
+            A local BA is in flight (``LocalMapper.busy``). The GBA then waits for the first frame
+            without one (at most ``ba_lag_frames`` later, when that BA lands by itself) rather than
+            wait for that BA's solve here; after ``global_ba_lag_frames`` more frames it lands anyway.
+
+        Returns
+        -------
+        bool
+            True when a GBA was applied (the map moved).
+        """
+        if self._pending_gba is None:
+            return False
+        self._pending_gba[1] += 1
+        age, lag = self._pending_gba[1], self.config.global_ba_lag_frames
+        if age >= lag and (not local_ba_busy or age >= 2 * lag):
+            return self.sync()
+        return False
+
+    def sync(self) -> bool:
+        """Apply the global BA in flight, if any (waits for it); True when one was applied.
+
+        Call it wherever the map must be final: before another loop, a merge, a save, or at the
+        end of a run. The local BA in flight lands first (``settle_map``), as ORB-SLAM stops local
+        mapping before it writes the GBA back.
+        """
+        if self._pending_gba is None:
+            return False
+        t0 = time.perf_counter()
+        fut, age, loop_kf = self._pending_gba
+        self._pending_gba = None
+        if self.settle_map is not None:
+            self.settle_map()
+        t1 = time.perf_counter()
+        sol = self.gba_runner.result(fut)
+        t2 = time.perf_counter()
+        applied = self._apply_gba(sol, update_points=True)
+        self.last_gba.update(loop_kf=loop_kf, frames=age, settle_ms=1e3 * (t1 - t0), wait_ms=1e3 * (t2 - t1),
+                             apply_ms=1e3 * (time.perf_counter() - t2), solve_ms=sol.time_ms)
+        return applied
+
+    def _apply_gba(self, sol, update_points: bool) -> bool:
+        """Write a GBA solution into the map (what was made meanwhile follows, see :mod:`global_ba`)."""
+        if not sol.ok:
+            log.warning("global BA failed (%s); the map keeps the pose-graph correction", sol.reason)
+            self.last_gba = {"ok": False, "reason": sol.reason}
+            return False
+        t0 = time.perf_counter()
+        self.last_gba = {"ok": True, **global_ba.apply_solution(self.map, sol, self._parent, self.K)}
+        t1 = time.perf_counter()
+        if update_points:
+            _update_geometry(self.map)
+        self.last_gba.update(write_ms=1e3 * (t1 - t0), geometry_ms=1e3 * (time.perf_counter() - t1))
+        return True

@@ -146,6 +146,14 @@ class Slam:
         self._ba_runner = BundleAdjustRunner(worker=config.ba_worker and config.local_ba
                                              and config.mapping.ba_lag_frames > 0)
         self._ba_runner.start()  # boots while the map initialises
+        # the global BA of a loop gets a worker of its own: queued in front of the local BAs, its second of
+        # work would hold them, and so tracking, back (docs/slam.md, Loop closing)
+        from geoexplore.slam import global_ba
+
+        gba_deferred = config.loop_closing and config.loop.global_ba and config.loop.global_ba_lag_frames > 0
+        self._gba_runner = BundleAdjustRunner(worker=config.ba_worker and gba_deferred and not config.localization_only,
+                                              pool="global", solver=global_ba.solve, inline_at_result=True)
+        self._gba_runner.start()
         _set_cv_threads(config.cv_threads, self._ba_runner.worker)
         self._start_map()
         self.atlas = self._make_atlas() if config.loop_closing and not config.localization_only else None
@@ -246,27 +254,44 @@ class Slam:
         return LocalMapper(m, self.K, self.config.mapping, self.config.local_ba, runner=self._ba_runner)
 
     def sync(self) -> None:
-        """Apply the local BA still in flight (``MappingConfig.ba_lag_frames``) to the active map.
+        """Apply the local BA (``MappingConfig.ba_lag_frames``) and the global BA of a loop
+        (``LoopConfig.global_ba_lag_frames``) still in flight to the active map.
 
         :func:`run_sequence` calls it after the last frame; call it before reading the final map
         of a run driven by :meth:`track`. The accessors do not call it, so reading the map mid-run
         leaves the run as it would have been.
         """
         self.mapper.sync()
+        self._land_global_ba(self.loop_closer.sync() if self.loop_closer is not None else False)
+
+    def _sync_local_ba(self) -> None:
+        self.mapper.sync()
+
+    def _land_global_ba(self, applied: bool, ref_before=None) -> None:
+        """After a deferred global BA moved the map: the last frame follows its reference keyframe."""
+        if not applied:
+            return
+        ref = self._ref_kf
+        if ref_before is not None and ref is not None and ref.id in self.map.keyframes and self._last is not None \
+                and self._last.T_cam_world is not None:
+            # the same world correction as the keyframe's (global_ba.keyframe_corrections), so the motion
+            # model predicts the next frame in the corrected map
+            self._last.T_cam_world = self._last.T_cam_world @ _inv(ref_before) @ ref.T_cam_world
+        self._cache_keyframes()
 
     def _make_loop_closer(self, m):
         """The back end's loop closer (BoW place recognition, Sim(3), pose graph) for map ``m``, or None."""
         try:
             from geoexplore.slam.bow import Vocabulary
-            from geoexplore.slam.loop_closing import LoopCloser, LoopConfig
+            from geoexplore.slam.loop_closing import LoopCloser
         except ImportError as exc:  # the back end is optional for tracking
             log.warning("loop closing unavailable: %s", exc)
             return None
         if getattr(self, "_vocabulary", None) is None:
             self._vocabulary = Vocabulary.load()
-        lc = LoopCloser(m, self.K, LoopConfig(seed=self.config.seed), vocabulary=self._vocabulary,
-                        parent_of=lambda k: self._kf_parent.get(k))
-        lc.settle_map = self.sync  # a loop is corrected on the map with its last BA applied
+        lc = LoopCloser(m, self.K, replace(self.config.loop, seed=self.config.seed), vocabulary=self._vocabulary,
+                        parent_of=lambda k: self._kf_parent.get(k), gba_runner=self._gba_runner)
+        lc.settle_map = self._sync_local_ba  # a loop or a GBA is applied on the map with its last BA applied
         return lc
 
     def _make_atlas(self):
@@ -431,6 +456,11 @@ class Slam:
         frame = Frame(timestamp, feats)
         with timer("local_ba"):  # a deferred BA lands before this frame is tracked once it is old enough
             self.mapper.tick()
+        if self.loop_closer is not None and self.loop_closer.busy:
+            with timer("loop_closing"):  # and so does a loop's global BA
+                ref = self._ref_kf
+                ref_before = ref.T_cam_world.copy() if ref is not None and ref.id in self.map.keyframes else None
+                self._land_global_ba(self.loop_closer.tick(self.mapper.busy), ref_before)
         cfg = self.config.tracking
         state = "lost"
         res = None
@@ -795,6 +825,7 @@ class Slam:
             "fps_excl_init": (len(after) / (ms / 1e3)) if ms > 0 else None,
             # the solver's own time (the per-frame ``local_ba`` stage is what the tracker spent on it)
             "local_ba": self._ba_runner.stats(),
+            "global_ba": self._gba_runner.stats(),
         }
 
 

@@ -7,7 +7,11 @@ import pytest
 pytestmark = pytest.mark.slow
 
 
-def run_orbit(with_loops: bool):
+def run_orbit(with_loops: bool, gba_lag: int | None = None, reloc: bool = True, keep: dict | None = None):
+    """Run the orbit; ``gba_lag`` sets ``LoopConfig.global_ba_lag_frames``; ``keep`` receives the trajectory,
+    the map points and what the last global BA did."""
+    from dataclasses import replace
+
     from geoexplore.geometry import ARDRONE_FRONT, umeyama
     from geoexplore.geometry.transforms import T_BODY_CAM
     from geoexplore.sim import load_world, make_renderer
@@ -22,7 +26,10 @@ def run_orbit(with_loops: bool):
     T_wc = traj.poses_se3[idx] @ T_BODY_CAM
     stamps = np.arange(len(idx)) / 20.0
     renderer = make_renderer(world, ARDRONE_FRONT)
-    slam = Slam(ARDRONE_FRONT, SlamConfig(seed=0, loop_closing=with_loops))
+    config = SlamConfig(seed=0, loop_closing=with_loops)
+    if gba_lag is not None:
+        config = replace(config, loop=replace(config.loop, global_ba_lag_frames=gba_lag))
+    slam = Slam(ARDRONE_FRONT, config)
     closed = []
     wrapped = {"closer": None}
 
@@ -47,13 +54,17 @@ def run_orbit(with_loops: bool):
         for t, T in zip(stamps, T_wc):
             record_loops()
             slam.track(renderer.render(T).grey, float(t))
+        slam.sync()
         tr = slam.trajectory()
+        if keep is not None:
+            keep.update(trajectory=tr, points=slam.map_points(),
+                        gba=dict(slam.loop_closer.last_gba) if slam.loop_closer is not None else {})
         gt = {round(float(t), 4): T[:3, 3] for t, T in zip(stamps, T_wc)}
         P = tr.positions_xyz
         Q = np.array([gt[round(float(t), 4)] for t in tr.timestamps])
         S = umeyama(P, Q)
         e = np.linalg.norm(S.apply(P) - Q, axis=1)
-        if with_loops:
+        if with_loops and reloc:
             reloc_err = relocalise_in_saved_map(slam, renderer, T_wc[::150], S)
     finally:
         renderer.close()
@@ -99,3 +110,27 @@ def test_orbit_closes_its_loop_and_the_ate_drops():
     # views along the orbit relocalise in the saved and reloaded map, within 5 cm of the truth
     assert len(reloc_err) >= 4 and np.mean(np.isfinite(reloc_err)) >= 0.75
     assert np.median(reloc_err) < 0.05
+
+
+def test_global_ba_beside_tracking_is_reproducible_and_lag_0_runs_it_at_the_loop():
+    from geoexplore.slam.config import LoopConfig
+
+    lag = LoopConfig().global_ba_lag_frames
+    runs = [{}, {}, {}]
+    ate, closed, stats, length, _ = run_orbit(True, reloc=False, keep=runs[0])
+    run_orbit(True, reloc=False, keep=runs[1])
+    ate_sync, closed_sync, _, _, _ = run_orbit(True, gba_lag=0, reloc=False, keep=runs[2])
+    print(f"ATE global BA {lag} frames late {ate:.4f} m, at the loop {ate_sync:.4f} m; {runs[0]['gba']}")
+    a, b, sync = runs
+    assert len(closed) >= 1 and stats["global_ba"]["count"] == len(closed)
+    # the GBA landed by frame count (the end of the run comes later), and moved what was made meanwhile
+    assert a["gba"]["ok"] and a["gba"]["frames"] >= lag and a["gba"]["propagated_keyframes"] > 0
+    # the same seed, the same bits: where and how fast the GBA ran did not shape the run
+    assert np.array_equal(a["trajectory"].timestamps, b["trajectory"].timestamps)
+    assert np.array_equal(a["trajectory"].poses_se3, b["trajectory"].poses_se3)
+    assert np.array_equal(a["points"], b["points"])
+    # lag 0 is the synchronous GBA: applied inside the loop's correction, nothing made meanwhile
+    assert len(closed_sync) >= 1 and sync["gba"]["ok"] and "frames" not in sync["gba"]
+    assert sync["gba"]["propagated_keyframes"] == 0
+    assert not np.array_equal(sync["trajectory"].poses_se3[-50:], a["trajectory"].poses_se3[-50:])
+    assert ate <= 0.01 * length and ate_sync <= 0.01 * length
