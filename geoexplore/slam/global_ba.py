@@ -180,7 +180,7 @@ def repose_corrections(m, W: dict, gba_xyz: dict, new_ids, parent_of: Callable[[
 
     Propagation moves a new keyframe with its spanning-tree parent, but at a loop's seam the
     parent can be an old keyframe the GBA barely moved while the keyframe's points moved with
-    the newer side (room orbit: keyframe 85, parent 1, 0.09 cm; its points ~1.6 cm). Its pose is
+    the newer side (room orbit: keyframe 85, parent 1, 0.09 cm; its points ~1.5 cm). Its pose is
     then re-optimised (:func:`backend.optimize_pose`, from the propagated pose) against the GBA
     positions of the points it observes, as ``LocalMapper._repose`` does after a late local BA;
     without it the next local BA moved that keyframe and dragged the frames recorded against
@@ -207,6 +207,7 @@ def repose_corrections(m, W: dict, gba_xyz: dict, new_ids, parent_of: Callable[[
     n_reposed : int
     """
     W = dict(W)
+    new = set(new_ids)
     done: set[int] = set()
     for k in new_ids:
         if k not in W:
@@ -224,8 +225,8 @@ def repose_corrections(m, W: dict, gba_xyz: dict, new_ids, parent_of: Callable[[
                 done.add(k)
                 continue
         p = parent_of(k)
-        if p in done or (p in W and p in new_ids):
-            W[k] = W[p]  # the parent was refined (or follows a refined one): keep the child rigid to it
+        if p in new and p in W:
+            W[k] = W[p]  # a new parent may have been refined (ascending ids: it was done first): stay rigid to it
     return W, len(done)
 
 

@@ -173,6 +173,7 @@ class LoopCloser:
         self.gba_runner = gba_runner if gba_runner is not None else BundleAdjustRunner(
             worker=False, pool="global", solver=global_ba.solve, inline_at_result=True)
         self._pending_gba = None  # [future, frames since submission, loop keyframe id] of a deferred GBA
+        self.gbas_landed = 0  # deferred GBAs applied so far (the system re-caches its keyframe poses after one)
         self.last_gba: dict = {}  # what the last applied GBA did (counts, ms)
         self.K = np.asarray(K, np.float64)
         self.config = config = config if config is not None else LoopConfig()
@@ -561,6 +562,7 @@ class LoopCloser:
         sol = self.gba_runner.result(fut)
         t2 = time.perf_counter()
         applied = self._apply_gba(sol, update_points=True)
+        self.gbas_landed += int(applied)
         self.last_gba.update(loop_kf=loop_kf, frames=age, settle_ms=1e3 * (t1 - t0), wait_ms=1e3 * (t2 - t1),
                              apply_ms=1e3 * (time.perf_counter() - t2), solve_ms=sol.time_ms)
         return applied

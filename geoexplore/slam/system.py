@@ -6,8 +6,9 @@ keyframe, local mapping runs before the next frame, and its bounded GTSAM local 
 another worker process (:mod:`geoexplore.slam.ba_worker`) and applied a fixed number of frames
 later. Python threads would only interleave under the GIL (pySLAM's local mapping falls behind
 tracking that way); applying by frame count, not by the clock, makes a seeded run reproducible
-bit for bit. The SLAM world frame is the first keyframe's camera frame;
-the scale is fixed by the initial map's median depth 1.
+bit for bit. A loop's global BA is solved the same way, in a worker of its own, and lands
+``LoopConfig.global_ba_lag_frames`` frames after the loop. The SLAM world frame is the first
+keyframe's camera frame; the scale is fixed by the initial map's median depth 1.
 """
 
 import logging
@@ -360,11 +361,13 @@ class Slam:
         """Run the loop closer on a new keyframe (it also indexes the keyframe for relocalisation)."""
         if self.loop_closer is None:
             return False
+        landed = self.loop_closer.gbas_landed
         with timer("loop_closing"):
             res = self.loop_closer.process(kf)
         if res:
             self.loops += 1
             log.info("loop closed: keyframe %d <-> %d (%d matches)", res.kf_id, res.loop_kf_id, res.n_matches)
+        if res or self.loop_closer.gbas_landed != landed:  # a loop candidate lands the GBA in flight first
             self._cache_keyframes()
         return bool(res)
 
@@ -801,7 +804,9 @@ class Slam:
         """Counts for ``stats.json``.
 
         ``local_ba`` holds the number of local BAs applied, how many were solved in the worker
-        process, and their mean optimisation time (ms) where they ran.
+        process, and their mean optimisation time (ms) where they ran; ``global_ba`` the same for
+        the deferred global BAs of loops (``LoopConfig.global_ba_lag_frames`` > 0; a GBA run at
+        the loop is not counted).
         """
         n = len(self._records)
         tracked = sum(1 for r in self._records if r[1] in ("ok", "relocalized"))

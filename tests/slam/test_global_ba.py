@@ -265,19 +265,24 @@ def test_a_new_keyframe_at_the_seam_is_reposed_on_the_points_the_gba_moved():
         if j in pt_of:
             m.add_observation(m.points[pt_of[j]], kf, k)
     assert (kf.point_ids >= 0).sum() >= 50
+    child = m.add_keyframe(7.0, scene.T_cam_world(7), obs[7][0])  # no GBA points: it follows keyframe 6
+    rel_child = child.T_cam_world @ _inv(kf.T_cam_world)
     T_true_new = scene.T_cam_world(6) @ _inv(D)
 
     import copy
 
     m2 = copy.deepcopy(m)
-    global_ba.apply_solution(m2, sol, {6: 0}.get)  # without K: rigid with the parent, which did not move
+    parents = {6: 0, 7: 6}
+    global_ba.apply_solution(m2, sol, parents.get)  # without K: rigid with the parent, which did not move
     np.testing.assert_allclose(m2.keyframes[6].T_cam_world, scene.T_cam_world(6), atol=1e-12)
-    out = global_ba.apply_solution(m, sol, {6: 0}.get, K=scene.camera.K)
+    out = global_ba.apply_solution(m, sol, parents.get, K=scene.camera.K)
     assert out["reposed_keyframes"] == 1
     def centre_error(T):
         return np.linalg.norm(_inv(T)[:3, 3] - _inv(T_true_new)[:3, 3])
 
     assert centre_error(m.keyframes[6].T_cam_world) < 0.05 * centre_error(scene.T_cam_world(6))
+    np.testing.assert_allclose(m.keyframes[7].T_cam_world @ _inv(m.keyframes[6].T_cam_world), rel_child, atol=1e-12)
+    assert out["propagated_keyframes"] == 2
 
 
 def _se3(v):
