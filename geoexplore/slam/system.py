@@ -19,7 +19,7 @@ import numpy as np
 
 from geoexplore.errors import SlamError
 from geoexplore.geometry.trajectory import Trajectory
-from geoexplore.slam import backend, pose_kernels
+from geoexplore.slam import backend, global_ba, pose_kernels
 from geoexplore.slam.ba_worker import BundleAdjustRunner
 from geoexplore.slam.config import SlamConfig
 from geoexplore.slam.initializer import reconstruct_two_view
@@ -149,8 +149,6 @@ class Slam:
         self._ba_runner.start()  # boots while the map initialises
         # the global BA of a loop gets a worker of its own: queued in front of the local BAs, its second of
         # work would hold them, and so tracking, back (docs/slam.md, Loop closing)
-        from geoexplore.slam import global_ba
-
         gba_deferred = config.loop_closing and config.loop.global_ba and config.loop.global_ba_lag_frames > 0
         self._gba_runner = BundleAdjustRunner(worker=config.ba_worker and gba_deferred and not config.localization_only,
                                               pool="global", solver=global_ba.solve, inline_at_result=True)

@@ -132,6 +132,23 @@ def test_worker_global_ba_is_the_inline_one_bit_for_bit(fresh_gba_pool):
     assert not np.array_equal(ref.xyz, problem.xyz)
 
 
+def test_a_dead_global_worker_falls_back_to_the_same_inline_result(fresh_gba_pool, caplog):
+    m, scene, _ = _drifted_map(n_views=4, n_points=200)
+    problem = global_ba.build_problem(m, scene.camera.K, 2)
+    runner = BundleAdjustRunner(worker=True, pool="global", solver=global_ba.solve, inline_at_result=True)
+    runner.result(runner.submit(problem))  # the worker is up
+    for proc in list(fresh_gba_pool._GLOBAL_POOL["pool"]._processes.values()):
+        proc.kill()
+        proc.join()
+    with caplog.at_level("WARNING"):
+        got = runner.result(runner.submit(problem))
+    assert "global BA worker" in caplog.text and "runs in the tracking process" in caplog.text
+    ref = global_ba.solve(problem)
+    assert np.array_equal(got.xyz, ref.xyz) and np.array_equal(got.poses, ref.poses)
+    assert not runner.worker and fresh_gba_pool._GLOBAL_POOL.get("failed")
+    assert not fresh_gba_pool._POOL.get("failed")  # the local BA's worker is another process, untouched
+
+
 def test_inline_at_result_solves_where_the_solution_is_taken():
     m, scene, _ = _drifted_map(n_views=4, n_points=200)
     problem = global_ba.build_problem(m, scene.camera.K, 2)
