@@ -114,6 +114,27 @@ def test_seeded_run_is_reproducible(room60):
     assert np.array_equal(a.map_points(), b.map_points())
 
 
+def test_a_global_ba_in_flight_lands_by_frame_count_and_before_a_save(room60, tmp_path):
+    from dataclasses import replace
+
+    stamps, imgs, _ = room60
+    cfg = SlamConfig()
+    cfg = replace(cfg, loop=replace(cfg.loop, global_ba_lag_frames=5))
+    slam, _ = run(imgs[:50], stamps[:50], cfg)
+    lc = slam.loop_closer
+    lc.submit_global_ba(max(slam.map.keyframes))  # as a loop's correction does
+    for t, im in zip(stamps[50:54], imgs[50:54]):
+        slam.track(im, t)
+    assert lc.busy  # 4 frames on: still in flight, the map is the one tracking goes on against
+    for t, im in zip(stamps[54:60], imgs[54:60]):  # the 5th frame, or the next one without a local BA in flight
+        slam.track(im, t)
+    assert not lc.busy and lc.last_gba["ok"] and 5 <= lc.last_gba["frames"] <= 10
+    lc.submit_global_ba(max(slam.map.keyframes))
+    slam.save_map(tmp_path / "map.npz")  # a save lands the GBA in flight first
+    assert not lc.busy and lc.last_gba["frames"] == 0
+    assert slam.stats()["global_ba"]["count"] == 2 and slam.stats()["lost"] == 0
+
+
 def test_wrong_image_size_is_a_clear_error():
     slam = Slam(ARDRONE_FRONT)
     with pytest.raises(SlamError, match="360, 640"):
