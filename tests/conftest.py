@@ -4,6 +4,14 @@ import os
 from pathlib import Path
 
 import pytest
+from hypothesis import settings
+
+# Under CI (the CI variable set, as .ci/run and the common CI services do) the property tests are
+# derandomized: the same tree gives the same run, and a red run is reproducible. Elsewhere they
+# draw new examples on every run, which is how they find new failures.
+settings.register_profile("ci", derandomize=True, print_blob=True)
+if os.environ.get("CI"):
+    settings.load_profile("ci")
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED_DATA = Path(os.environ.get("GEOEXPLORE_SHARED_DATA", REPO.parent / "shared" / "data"))
