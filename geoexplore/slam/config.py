@@ -252,8 +252,13 @@ class LoopConfig:
         (or earlier, at the next loop, a merge, a save or the end), waiting for it if it is not
         done; keyframes and points made meanwhile move with their parent and reference keyframe
         (:mod:`geoexplore.slam.global_ba`). Fixed by frame count, not the clock, so a run stays
-        reproducible; ``SlamConfig.ba_worker`` solves it in a worker process of its own. 0 runs
-        it synchronously at the loop (the behaviour before, bit for bit).
+        reproducible; ``SlamConfig.ba_worker`` solves it in a worker process of its own. 0 (the
+        default) runs it synchronously at the loop. 40 measured on the 507-frame room orbit: the
+        longest frame 1291 -> 386 ms, ATE 0.64 -> 0.72 cm. In the exploration loop (the CLI's
+        default run, 380 keyframes by its third loop) it made the result worse, so it is not the
+        default: each GBA took ~11 s in the worker, longer than 40 frames, so the tracker still
+        waited for it, the local BAs beside it slowed from 100 to 157 ms, and the run ended with
+        565 keyframes, 4 loops and ATE 5.0 cm against 380, 3 and 2.3 cm (docs/slam.md).
     seed : int
         Seeds the Sim(3) RANSAC (the system sets it from ``SlamConfig.seed``).
     """
@@ -267,7 +272,7 @@ class LoopConfig:
     pose_graph_iterations: int = 20
     global_ba: bool = True
     global_ba_iterations: int = 3
-    global_ba_lag_frames: int = 40
+    global_ba_lag_frames: int = 0
     seed: int = 0
 
 

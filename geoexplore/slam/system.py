@@ -6,8 +6,8 @@ keyframe, local mapping runs before the next frame, and its bounded GTSAM local 
 another worker process (:mod:`geoexplore.slam.ba_worker`) and applied a fixed number of frames
 later. Python threads would only interleave under the GIL (pySLAM's local mapping falls behind
 tracking that way); applying by frame count, not by the clock, makes a seeded run reproducible
-bit for bit. A loop's global BA is solved the same way, in a worker of its own, and lands
-``LoopConfig.global_ba_lag_frames`` frames after the loop. The SLAM world frame is the first
+bit for bit. A loop's global BA runs at the loop, or (``LoopConfig.global_ba_lag_frames`` > 0)
+the same way, in a worker of its own, landing that many frames after the loop. The SLAM world frame is the first
 keyframe's camera frame; the scale is fixed by the initial map's median depth 1.
 """
 

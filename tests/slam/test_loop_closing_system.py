@@ -113,12 +113,10 @@ def test_orbit_closes_its_loop_and_the_ate_drops():
 
 
 def test_global_ba_beside_tracking_is_reproducible_and_lag_0_runs_it_at_the_loop():
-    from geoexplore.slam.config import LoopConfig
-
-    lag = LoopConfig().global_ba_lag_frames
+    lag = 40  # the lag measured on this orbit (docs/slam.md, Loop closing); the default is 0
     runs = [{}, {}, {}]
-    ate, closed, stats, length, _ = run_orbit(True, reloc=False, keep=runs[0])
-    run_orbit(True, reloc=False, keep=runs[1])
+    ate, closed, stats, length, _ = run_orbit(True, gba_lag=lag, reloc=False, keep=runs[0])
+    run_orbit(True, gba_lag=lag, reloc=False, keep=runs[1])
     ate_sync, closed_sync, _, _, _ = run_orbit(True, gba_lag=0, reloc=False, keep=runs[2])
     print(f"ATE global BA {lag} frames late {ate:.4f} m, at the loop {ate_sync:.4f} m; {runs[0]['gba']}")
     a, b, sync = runs
