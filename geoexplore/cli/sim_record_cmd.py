@@ -42,7 +42,9 @@ def add_parser(ss):
     p.add_argument("--blur-samples", type=int, default=5, help="renders averaged per frame with --exposure")
     p.add_argument("--depth", action="store_true", help="also write mav0/depth0 (16-bit PNG, mm)")
     p.add_argument("--seed", type=int, default=0, help="seeds image noise and the ground-truth cloud")
-    p.add_argument("--gt-points", type=int, default=200_000, help="points in gt_cloud.ply (default 200000)")
+    p.add_argument("--gt-points", type=int, default=200_000,
+                   help="points in gt_cloud.ply (default 200000, whatever the world's size: measure a sparse "
+                        "cloud with evaluate --cloud-model plane)")
     p.add_argument("--backend", choices=["auto", "gl", "ray"], default="auto")
     p.add_argument("--overwrite", action="store_true", help="replace an existing output directory")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
