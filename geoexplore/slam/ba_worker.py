@@ -91,6 +91,18 @@ class BASolution:
     outliers: np.ndarray
     time_ms: float
 
+    @staticmethod
+    def from_result(res, pt_ids, xyz) -> "BASolution":
+        """A back-end BA result (``res.kf_poses``, ``res.outlier_observations``) as arrays, with its
+        optimised points ``pt_ids`` (n,) and ``xyz`` (n, 3)."""
+        kf_ids = np.fromiter(res.kf_poses, np.int64, len(res.kf_poses))
+        # sorted: erasing observations gives the same map in any order, and arrays need one
+        out = np.array(sorted(res.outlier_observations), np.int64).reshape(-1, 2)
+        return BASolution(bool(res.ok), res.reason, kf_ids,
+                          np.array([res.kf_poses[k] for k in kf_ids.tolist()], np.float64).reshape(-1, 4, 4),
+                          np.asarray(pt_ids, np.int64), np.asarray(xyz, np.float64).reshape(-1, 3), out,
+                          float(res.time_ms))
+
 
 def solve(problem: BAProblem) -> BASolution:
     """Run :func:`backend.local_bundle_adjust` on ``problem`` (in whichever process calls it)."""
@@ -98,13 +110,7 @@ def solve(problem: BAProblem) -> BASolution:
     res = backend.local_bundle_adjust(poses, set(problem.fixed_ids), (problem.pt_ids, problem.xyz),
                                       problem.observations, problem.K, iterations=0,
                                       first_pass_iterations=problem.iterations)
-    kf_ids = np.fromiter(res.kf_poses, np.int64, len(res.kf_poses))
-    pt_ids, xyz = res.extra.get("point_rows", (problem.pt_ids, problem.xyz))
-    out = np.array(sorted(res.outlier_observations), np.int64).reshape(-1, 2)
-    return BASolution(bool(res.ok), res.reason, kf_ids,
-                      np.array([res.kf_poses[k] for k in kf_ids.tolist()], np.float64).reshape(-1, 4, 4),
-                      np.asarray(pt_ids, np.int64), np.asarray(xyz, np.float64).reshape(-1, 3), out,
-                      float(res.time_ms))
+    return BASolution.from_result(res, *res.extra.get("point_rows", (problem.pt_ids, problem.xyz)))
 
 
 def _init_worker() -> None:

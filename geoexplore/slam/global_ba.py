@@ -108,14 +108,8 @@ def solve(problem: GlobalBAProblem) -> BASolution:
     res = backend.global_bundle_adjust(poses, (problem.pt_ids, problem.xyz), problem.observations, problem.K,
                                        fixed_kf_ids=set(problem.fixed_ids), iterations=problem.iterations,
                                        scale_factor=problem.scale_factor)
-    kf_ids = np.fromiter(res.kf_poses, np.int64, len(res.kf_poses))
     pt_ids = np.fromiter(res.point_xyz, np.int64, len(res.point_xyz))
-    xyz = np.array([res.point_xyz[p] for p in pt_ids.tolist()], np.float64).reshape(-1, 3)
-    # sorted: erasing observations gives the same map in any order, and arrays need one
-    out = np.array(sorted(res.outlier_observations), np.int64).reshape(-1, 2)
-    return BASolution(bool(res.ok), res.reason, kf_ids,
-                      np.array([res.kf_poses[k] for k in kf_ids.tolist()], np.float64).reshape(-1, 4, 4),
-                      pt_ids, xyz, out, float(res.time_ms))
+    return BASolution.from_result(res, pt_ids, [res.point_xyz[p] for p in pt_ids.tolist()])
 
 
 def _inv(T):
