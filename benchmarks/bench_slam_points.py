@@ -27,6 +27,8 @@ sys.path.insert(0, str(HERE))
 
 from _machine import machine_line  # noqa: E402
 
+from geoexplore.eval.cloud import CLOUD_MODELS  # noqa: E402
+
 PEER_DIR = HERE.parents[1] / "shared" / "tools" / "orbslam3_peer"
 
 
@@ -94,7 +96,7 @@ def main(argv=None) -> int:
     ap.add_argument("--peer-vocab", default=None)
     ap.add_argument("--peer-dir", default=str(PEER_DIR))
     ap.add_argument("--peer-settings", default=str(PEER_DIR / "settings" / "synth640.yaml"))
-    ap.add_argument("--cloud-model", choices=("nn", "plane"), default="plane",
+    ap.add_argument("--cloud-model", choices=CLOUD_MODELS, default="plane",
                     help="distance to the nearest ground-truth point, or to its local plane (default: the "
                          "simulator's sampled cloud is sparse; docs/evaluation.md)")
     ap.add_argument("--work", default=None, help="where the peer's per-frame points go (default: a temporary dir)")

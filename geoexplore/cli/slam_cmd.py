@@ -81,7 +81,7 @@ def _evaluate(seq, run, seq_dir):
 
     from geoexplore.errors import EvaluationError
     from geoexplore.eval.ape import ape
-    from geoexplore.eval.cloud import build_gt_index, cloud_accuracy
+    from geoexplore.eval.cloud import build_gt_index, cloud_accuracy, gt_spacing
     from geoexplore.io.ply import read_ply
 
     gt = seq.groundtruth_cam  # EuRoC: T_world_body @ T_body_cam; TUM: already the camera
@@ -99,9 +99,10 @@ def _evaluate(seq, run, seq_dir):
         # both models: the thesis' nearest point, and the local plane, which a simulator's sampled
         # cloud needs (200k points leave centimetres between samples; docs/evaluation.md)
         tree = build_gt_index(read_ply(gt_cloud), str(gt_cloud))
-        out["cloud"] = cloud_accuracy(run.map_points, alignment=res.alignment, tree=tree).as_dict()
-        out["cloud_plane"] = cloud_accuracy(run.map_points, alignment=res.alignment, tree=tree,
-                                            model="plane").as_dict()
+        spacing = gt_spacing(tree)
+        for key, model in (("cloud", "nn"), ("cloud_plane", "plane")):
+            out[key] = cloud_accuracy(run.map_points, alignment=res.alignment, tree=tree, model=model,
+                                      spacing=spacing).as_dict()
     return out
 
 

@@ -139,7 +139,7 @@ def cloud_accuracy(est_points, gt_points=None, alignment: Sim3 | None = None, sa
                    seed: int | np.random.Generator | None = 0, tree=None, workers: int = -1,
                    progress: Callable[[int, int], None] | None = None,
                    name: str = "estimated cloud", gt_name: str = "ground-truth cloud",
-                   model: str = "nn") -> CloudAccuracy:
+                   model: str = "nn", spacing: float | None = None) -> CloudAccuracy:
     """Accuracy of an estimated cloud after the trajectory alignment.
 
     Parameters
@@ -163,6 +163,9 @@ def cloud_accuracy(est_points, gt_points=None, alignment: Sim3 | None = None, sa
     model : {"nn", "plane"}
         Distance to the nearest ground-truth point (the thesis'), or to its local plane
         (module docstring); use ``"plane"`` when the ground truth is sparse.
+    spacing : float or None
+        :func:`gt_spacing` of the ground truth, when the caller already has it (one tree, several
+        estimates); None computes it.
 
     Raises
     ------
@@ -201,4 +204,4 @@ def cloud_accuracy(est_points, gt_points=None, alignment: Sim3 | None = None, sa
         if progress is not None:
             progress(hi, n)
     return CloudAccuracy(int(est.shape[0]), dist, error_stats(dist, name), sampled, aligned, model,
-                         gt_spacing(tree, workers=workers))
+                         gt_spacing(tree, workers=workers) if spacing is None else float(spacing))

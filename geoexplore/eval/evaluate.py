@@ -15,7 +15,7 @@ import numpy as np
 
 from geoexplore.errors import EvaluationError
 from geoexplore.eval.ape import ape
-from geoexplore.eval.cloud import build_gt_index, cloud_accuracy
+from geoexplore.eval.cloud import build_gt_index, cloud_accuracy, gt_spacing
 from geoexplore.eval.config import EvalConfig
 from geoexplore.eval.naming import display_names, find_timing_log, sequence_name, split_method_run
 from geoexplore.eval.report import EstimateResult, EvaluationReport, write_report
@@ -87,6 +87,7 @@ def evaluate(gt: Trajectory, estimates: Sequence[Estimate], config: EvalConfig |
     if progress is not None:
         progress(0, total)
     tree = build_gt_index(gt_cloud) if with_cloud else None
+    spacing = gt_spacing(tree) if with_cloud else None  # one ground truth: its spacing once, for every estimate
     results = []
     for e in estimates:
         a = ape(gt, e.trajectory, align=config.align, n_align=config.n_align, max_diff=config.max_diff,
@@ -100,7 +101,7 @@ def evaluate(gt: Trajectory, estimates: Sequence[Estimate], config: EvalConfig |
             cloud = cloud_accuracy(
                 e.cloud, alignment=a.alignment, sample=config.sample, seed=config.seed, tree=tree,
                 progress=None if progress is None else (lambda d, _t, b=base: progress(b + d, total)),
-                name=e.cloud_source or f"{e.name} cloud", model=config.cloud_model)
+                name=e.cloud_source or f"{e.name} cloud", model=config.cloud_model, spacing=spacing)
             done += n_cloud(e)
         speed = None
         if e.timing is not None:

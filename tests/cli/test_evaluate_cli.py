@@ -356,3 +356,10 @@ def test_cloud_model_plane(tmp_path, capsys):
     with pytest.raises(SystemExit):  # argparse's one-line usage error
         run_cli(capsys, *args, "--cloud-model", "mesh")
     assert "--cloud-model: invalid choice: 'mesh'" in capsys.readouterr().err
+
+
+def test_cli_cloud_model_choices_are_the_librarys():
+    from geoexplore.cli.evaluate_cmd import CLOUD_MODEL_CHOICES
+    from geoexplore.eval.cloud import CLOUD_MODELS
+
+    assert CLOUD_MODEL_CHOICES == CLOUD_MODELS  # the CLI copies them so that its import stays cheap
