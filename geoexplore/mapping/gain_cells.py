@@ -81,6 +81,45 @@ def _outside_wedge(xlo, ylo, cell, ox, oy, rwc, intr):
     return n_left == 4 or n_right == 4
 
 
+@njit(cache=True, inline="always")
+def _view_count(ox, oy, oz, rwc, level, targets, start, origin, nx, ny, cell, intr, max_range, r2max, res, inv_res,
+                k0, k1, k2, R0, R1, R2, bits, seen, mark):
+    """Targets one camera (centre ``o``, R_wc ``rwc``) sees; with a non-empty ``seen`` (bool, one per
+    target) only those not seen yet count, and ``mark`` sets the ones it sees."""
+    use_seen = seen.shape[0] > 0
+    g = 0
+    iy0 = max(0, np.int64(np.floor((oy - max_range - _SLACK - origin[1]) / cell)))
+    iy1 = min(ny - 1, np.int64(np.floor((oy + max_range + _SLACK - origin[1]) / cell)))
+    for iy in range(iy0, iy1 + 1):
+        ylo = origin[1] + iy * cell
+        # the range circle's chord over this row, from the row's nearest y
+        dy = 0.0 if ylo <= oy <= ylo + cell else min(abs(ylo - oy), abs(ylo + cell - oy))
+        dy = max(0.0, dy - _SLACK)
+        h2 = r2max - dy * dy
+        if h2 < 0.0:
+            continue
+        h = np.sqrt(h2) + _SLACK
+        ix0 = max(0, np.int64(np.floor((ox - h - origin[0]) / cell)))
+        ix1 = min(nx - 1, np.int64(np.floor((ox + h - origin[0]) / cell)))
+        for ix in range(ix0, ix1 + 1):
+            c = iy * nx + ix
+            if start[c] == start[c + 1]:
+                continue
+            if level and _outside_wedge(origin[0] + ix * cell, ylo, cell, ox, oy, rwc, intr):
+                continue
+            for j in range(start[c], start[c + 1]):
+                if use_seen and seen[j]:
+                    continue
+                tx, ty, tz = targets[j, 0], targets[j, 1], targets[j, 2]
+                if not in_view(tx - ox, ty - oy, tz - oz, rwc, r2max, 1e-9, intr, 0.0):
+                    continue
+                if sight_free_bits(ox, oy, oz, tx, ty, tz, res, inv_res, k0, k1, k2, R0, R1, R2, bits):
+                    g += 1
+                    if mark:
+                        seen[j] = True
+    return g
+
+
 @njit(cache=True)
 def view_gains_cells(cand, yaw, targets, start, origin, shape, cell, R_bc, t_bc, intr, max_range, res, inv_res,
                      kmin, kmax, bits):
@@ -105,36 +144,94 @@ def view_gains_cells(cand, yaw, targets, start, origin, shape, cell, R_bc, t_bc,
     r2max = max_range * max_range
     k0, k1, k2 = kmin[0], kmin[1], kmin[2]
     R0, R1, R2 = kmax[0] - k0, kmax[1] - k1, kmax[2] - k2
-    nx, ny = shape[0], shape[1]
     level = R_bc[2, 0] == 0.0 and R_bc[2, 2] == 0.0
     rwc = np.empty((3, 3))
+    no_seen = np.zeros(0, np.bool_)
     for i in range(nc):
         ox, oy, oz = camera_at(cand[i, 0], cand[i, 1], cand[i, 2], yaw[i], R_bc, t_bc, rwc)
-        g = 0
-        iy0 = max(0, np.int64(np.floor((oy - max_range - _SLACK - origin[1]) / cell)))
-        iy1 = min(ny - 1, np.int64(np.floor((oy + max_range + _SLACK - origin[1]) / cell)))
-        for iy in range(iy0, iy1 + 1):
-            ylo = origin[1] + iy * cell
-            # the range circle's chord over this row, from the row's nearest y
-            dy = 0.0 if ylo <= oy <= ylo + cell else min(abs(ylo - oy), abs(ylo + cell - oy))
-            dy = max(0.0, dy - _SLACK)
-            h2 = r2max - dy * dy
-            if h2 < 0.0:
-                continue
-            h = np.sqrt(h2) + _SLACK
-            ix0 = max(0, np.int64(np.floor((ox - h - origin[0]) / cell)))
-            ix1 = min(nx - 1, np.int64(np.floor((ox + h - origin[0]) / cell)))
-            for ix in range(ix0, ix1 + 1):
-                c = iy * nx + ix
-                if start[c] == start[c + 1]:
+        out[i] = _view_count(ox, oy, oz, rwc, level, targets, start, origin, shape[0], shape[1], cell, intr,
+                             max_range, r2max, res, inv_res, k0, k1, k2, R0, R1, R2, bits, no_seen, False)
+    return out
+
+
+@njit(cache=True)
+def _wrap(a):
+    return (a + np.pi) % (2.0 * np.pi) - np.pi
+
+
+@njit(cache=True)
+def _toward(prev, travel, goal_yaw, max_turn, budget):
+    """The heading within ``max_turn`` of ``prev`` and ``budget`` of ``goal_yaw`` closest to ``travel``
+    (radians; on a grid of 1/720 of the turn); the turn toward the goal when no heading keeps both."""
+    best, best_d = _wrap(prev + min(max(_wrap(goal_yaw - prev), -max_turn), max_turn)), 10.0
+    span = min(max_turn, np.pi)
+    for k in range(721):
+        y = _wrap(prev - span + 2.0 * span * k / 720.0)
+        if abs(_wrap(y - goal_yaw)) > budget:
+            continue
+        d = abs(_wrap(y - travel))
+        if d < best_d:
+            best, best_d = y, d
+    return best
+
+
+@njit(cache=True)
+def sweep_yaws(stations, travel, free_look, max_turn, budget, yaw0, goal, goal_yaw, yaws, min_new, targets, start,
+               origin, shape, cell, R_bc, t_bc, intr, max_range, res, inv_res, kmin, kmax, bits):
+    """(m,) float64: a heading for each station along a path, greedily the one that sees most targets
+    no earlier station (and not the goal's view) sees.
+
+    Station ``i`` may turn at most ``max_turn[i]`` rad from station ``i - 1`` (``yaw0`` before the
+    first) and must stay within ``budget[i]`` rad of ``goal_yaw`` (so the goal's heading is still
+    reached on arrival). A station with ``free_look[i]`` False, or whose best candidate of ``yaws``
+    sees fewer than ``min_new`` new targets, turns toward ``travel[i]`` (the direction of flight)
+    as far as both limits allow. When the goal's heading is out of reach from ``yaw0`` at all,
+    the stations turn toward it as fast as allowed.
+
+    Parameters
+    ----------
+    stations : (m, 3) float64
+        Body positions along the path, metres, in flight order.
+    travel, max_turn, budget : (m,) float64
+        Radians. ``free_look`` : (m,) bool.
+    goal : (3,) float64, goal_yaw : float
+        The path's end and heading; the targets its camera sees count as seen from the start.
+    yaws : (n,) float64
+        Candidate headings, radians.
+    targets ... bits
+        As :func:`view_gains_cells`.
+    """
+    m = stations.shape[0]
+    out = np.empty(m)
+    r2max = max_range * max_range
+    k0, k1, k2 = kmin[0], kmin[1], kmin[2]
+    R0, R1, R2 = kmax[0] - k0, kmax[1] - k1, kmax[2] - k2
+    level = R_bc[2, 0] == 0.0 and R_bc[2, 2] == 0.0
+    nx, ny = shape[0], shape[1]
+    rwc = np.empty((3, 3))
+    seen = np.zeros(targets.shape[0], np.bool_)
+    ox, oy, oz = camera_at(goal[0], goal[1], goal[2], goal_yaw, R_bc, t_bc, rwc)
+    _view_count(ox, oy, oz, rwc, level, targets, start, origin, nx, ny, cell, intr, max_range, r2max, res, inv_res,
+                k0, k1, k2, R0, R1, R2, bits, seen, True)
+    prev = yaw0
+    for i in range(m):
+        best, best_g = 0.0, -1
+        if free_look[i]:
+            for c in range(yaws.shape[0]):
+                y = yaws[c]
+                if abs(_wrap(y - prev)) > max_turn[i] or abs(_wrap(y - goal_yaw)) > budget[i]:
                     continue
-                if level and _outside_wedge(origin[0] + ix * cell, ylo, cell, ox, oy, rwc, intr):
-                    continue
-                for j in range(start[c], start[c + 1]):
-                    tx, ty, tz = targets[j, 0], targets[j, 1], targets[j, 2]
-                    if not in_view(tx - ox, ty - oy, tz - oz, rwc, r2max, 1e-9, intr, 0.0):
-                        continue
-                    if sight_free_bits(ox, oy, oz, tx, ty, tz, res, inv_res, k0, k1, k2, R0, R1, R2, bits):
-                        g += 1
-        out[i] = g
+                ox, oy, oz = camera_at(stations[i, 0], stations[i, 1], stations[i, 2], y, R_bc, t_bc, rwc)
+                g = _view_count(ox, oy, oz, rwc, level, targets, start, origin, nx, ny, cell, intr, max_range, r2max,
+                                res, inv_res, k0, k1, k2, R0, R1, R2, bits, seen, False)
+                # ties: the heading closer to the direction of flight
+                if g > best_g or (g == best_g and abs(_wrap(y - travel[i])) < abs(_wrap(best - travel[i]))):
+                    best, best_g = y, g
+        if best_g < min_new:
+            best = _toward(prev, travel[i], goal_yaw, max_turn[i], budget[i])
+        out[i] = best
+        ox, oy, oz = camera_at(stations[i, 0], stations[i, 1], stations[i, 2], best, R_bc, t_bc, rwc)
+        _view_count(ox, oy, oz, rwc, level, targets, start, origin, nx, ny, cell, intr, max_range, r2max, res,
+                    inv_res, k0, k1, k2, R0, R1, R2, bits, seen, True)
+        prev = best
     return out

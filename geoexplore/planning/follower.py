@@ -93,7 +93,12 @@ class FollowerConfig:
         in the last ``yaw_blend_distance``: the drone yaws while it flies and arrives facing the
         goal. Once started, the goal's yaw is kept to the end of the path.
     yaw_lead_s : float
-        ``early_goal_yaw``: seconds of margin on the turn (the yaw response's lag), s.
+        ``early_goal_yaw``: seconds of margin on the turn (the yaw response's lag), s; ``look_along``:
+        how far ahead, in seconds of flight, the heading of the path's look schedule is taken.
+    look_along : bool
+        Face the headings of the path's ``look`` schedule (when it has one) instead of the direction
+        of travel, until the turn to the goal's yaw: the camera sees unexplored space on the way.
+        Only without SLAM: monocular SLAM wants the camera along the motion.
     """
 
     v_max: float = 1.5
@@ -118,6 +123,7 @@ class FollowerConfig:
     turn_speed_floor: float = 0.3
     early_goal_yaw: bool = False
     yaw_lead_s: float = 0.5
+    look_along: bool = False
 
     @classmethod
     def without_slam(cls, drone=None, **overrides) -> FollowerConfig:
@@ -328,8 +334,12 @@ class PathFollower:
             # start the turn when the flight left is no longer than the turn (the drone yaws as it flies)
             turn_s = abs(float(wrap_angle(goal_yaw - yaw))) / cfg.yaw_rate_max + cfg.yaw_lead_s
             self._goal_yaw_on = left <= speed * turn_s
+        look = self.path.look if cfg.look_along else None
         if left <= cfg.yaw_blend_distance or self._goal_yaw_on:
             yaw_des = goal_yaw
+        elif look is not None and len(look[0]) and self._s + speed * cfg.yaw_lead_s <= look[0][-1]:
+            # the heading of the next station of the look schedule (taken a little ahead: the yaw lags)
+            yaw_des = float(look[1][int(np.searchsorted(look[0], self._s + speed * cfg.yaw_lead_s))])
         elif np.hypot(direction[0], direction[1]) > 0.3:
             yaw_des = float(np.arctan2(direction[1], direction[0]))
         else:

@@ -153,6 +153,12 @@ class PolicyConfig:
         the built-in worlds: 5 m in the room, 10 m in testworld).
     camera : PinholeCamera or None
         ``visible``: the drone's camera (None: the AR.Drone front camera, mounted as ``T_BODY_CAM``).
+    look_along : bool
+        ``gain`` (tour mode): give each path a look schedule (``Path.look``,
+        :mod:`geoexplore.planning.look`): headings on the way that see unexplored space beside
+        the path. For a follower without SLAM to protect (``FollowerConfig.look_along``).
+    look : LookConfig or None
+        ``look_along``'s stations and limits (None: the defaults).
     path_margin : float
         ``gain`` (tour mode): its collision checker grows the body radius by this much, metres.
         Its goals sweep along walls and past thin structures (the room's ladder) that the map
@@ -186,6 +192,8 @@ class PolicyConfig:
     view_range: float | None = None
     camera: object | None = None
     path_margin: float = 0.1
+    look_along: bool = False
+    look: object | None = None
 
     def __post_init__(self):
         if self.seed <= 0:
@@ -491,6 +499,7 @@ class GainPlanner(FrontierPlanner):
     def __init__(self, config: PolicyConfig | None = None):
         super().__init__(config)
         self._target_size = 0
+        self._targets_cache = None  # (snapshot, targets): the visible gain's targets of the last snapshot
 
     def collision_config(self) -> CollisionConfig:
         """``PolicyConfig.collision`` with the body radius grown by ``path_margin`` (tour mode)."""
@@ -559,69 +568,35 @@ class GainPlanner(FrontierPlanner):
         counts when it projects into the camera image within ``view_range`` and the ray to it
         passes free voxels only (the viewpoint layer's walk, ``mapping.raycast``).
         """
-        from geoexplore.geometry import ARDRONE_FRONT
-        from geoexplore.geometry.transforms import T_BODY_CAM
-        from geoexplore.mapping import frontier_kernels as fk
         from geoexplore.mapping import raycast as rc
-        from geoexplore.mapping.gain_cells import bin_targets_xy, view_gains_cells
+        from geoexplore.mapping.gain_cells import view_gains_cells
 
-        view = snapshot.map
-        keys = [np.asarray(f.keys, dtype=np.int64).reshape(-1, 3) for f in snapshot.frontiers]
-        if not keys or len(cands) == 0:
+        if len(cands) == 0:
+            return np.zeros(0)
+        t = self._gain_targets(snapshot)
+        if t is None:
             return np.zeros(len(cands))
-        # Only a sample of ``visible_targets`` targets is ray cast, so a sample of the frontier voxels
-        # (4x that many, evenly in key order) is expanded; the target count is scaled back to all of them.
-        sizes = np.array([len(k) for k in keys], dtype=np.int64)
-        n_all = int(sizes.sum())
-        if n_all > 4 * self.config.visible_targets:
-            # the rows of the concatenation the sample takes, read from each frontier's own array
-            pick = np.linspace(0, n_all - 1, 4 * self.config.visible_targets).round().astype(np.int64)
-            ends = np.cumsum(sizes)
-            cut = np.searchsorted(pick, ends)
-            K = np.concatenate([k[pick[a:b] - (e - len(k))] for k, e, a, b in zip(keys, ends, np.r_[0, cut[:-1]], cut)])
-        else:
-            K = np.concatenate(keys)
-        res = float(view.resolution)
-        lo = np.asarray(snapshot.omega.lo, dtype=np.float64)
-        hi = np.asarray(snapshot.omega.hi, dtype=np.float64)
-        # the distinct unknown neighbours inside Ω in (x, y, z) order: one kernel, then a sort of their codes
-        shape = view._kmax - view._kmin + 1
-        bits = view.free_bit_set()  # None for a domain too big for dense bit sets
-        small = bits is not None
-        seen = np.zeros((int(np.prod(shape)) + 7) >> 3 if small else 0, np.uint8)
-        code = fk.unknown_face_neighbours(np.ascontiguousarray(K), lo, hi, res, view._kmin, view._kmax, view._nb,
-                                          view._tkeys, view._tvals, view._blocks, seen)
-        code = np.sort(code) if small else np.unique(code)
-        nyz = int(shape[1] * shape[2])
-        nb = np.stack([code // nyz, (code // int(shape[2])) % int(shape[1]), code % int(shape[2])], axis=1)
-        nb += view._kmin
-        if len(nb) == 0:
-            return np.zeros(len(cands))
-        total = len(nb) * (n_all / len(K))
-        m = self.config.visible_targets
-        if len(nb) > m:
-            nb = nb[np.linspace(0, len(nb) - 1, m).round().astype(np.int64)]
-        P = np.ascontiguousarray((nb + 0.5) * res)
-        cam = self.config.camera or ARDRONE_FRONT
-        Tbc = T_BODY_CAM
-        intr = np.array([cam.fx, cam.fy, cam.cx, cam.cy, cam.width, cam.height], dtype=np.float64)
-        rng_m = self.config.view_range
-        if rng_m is None:  # the viewpoint layer's range in the built-in worlds: 5 m indoors, 10 m in a 60 m Ω
-            rng_m = float(np.clip(0.25 * max(snapshot.omega.size[0], snapshot.omega.size[1]), 5.0, 10.0))
         pos = np.ascontiguousarray(cands.position, dtype=np.float64)
         yaw = np.ascontiguousarray(cands.yaw, dtype=np.float64)
-        tail = (np.ascontiguousarray(Tbc[:3, :3]), np.ascontiguousarray(Tbc[:3, 3]), intr, float(rng_m), res,
-                1.0 / res, view._kmin, view._kmax)
-        if small:
-            # one bit per voxel of the domain: every walk step is a byte read instead of a block hash;
-            # the targets in xy columns of a fifth of the range: each viewpoint visits those it can see
-            cell = max(4.0 * res, 0.2 * float(rng_m))
-            g = view_gains_cells(pos, yaw, *bin_targets_xy(P, cell), cell, *tail, bits)
+        view = snapshot.map
+        if t.bits is not None:
+            g = view_gains_cells(pos, yaw, *t.binned, t.cell, *t.tail, t.bits)
         else:
             n = len(cands)
-            g = rc.view_gains(pos, yaw, np.zeros(n, dtype=np.int64), np.full(n, len(P), dtype=np.int64), P, *tail,
-                              view._nb, view._tkeys, view._tvals, view._blocks)
-        return g.astype(np.float64) * (total / len(P))
+            g = rc.view_gains(pos, yaw, np.zeros(n, dtype=np.int64), np.full(n, len(t.points), dtype=np.int64),
+                              t.points, *t.tail, view._nb, view._tkeys, view._tvals, view._blocks)
+        return g.astype(np.float64) * t.scale
+
+    def _gain_targets(self, snapshot: PlannerSnapshot):
+        """:func:`~geoexplore.planning.gain_targets.gain_targets` of this snapshot (built once per snapshot)."""
+        cached = self._targets_cache
+        if cached is None or cached[0] is not snapshot:
+            from geoexplore.planning.gain_targets import gain_targets
+
+            cfg = self.config
+            cached = self._targets_cache = (snapshot, gain_targets(snapshot, cfg.visible_targets, cfg.view_range,
+                                                                   cfg.camera))
+        return cached[1]
 
     def tour(self, snapshot: PlannerSnapshot, cands: CandidateSet) -> list[list[int]]:
         """Clusters in FUEL's tour order, each as candidate rows to try (the refined viewpoint first).
@@ -689,10 +664,24 @@ class GainPlanner(FrontierPlanner):
                 t = float(self._time_cost(snapshot, path.length, cands.yaw[i]))
                 self.current = Path(path.waypoints, path.yaws, fid,
                                     info={**path.info, "gain": float(gain[i]), "score": float(gain[i]) / t,
-                                          "tour_rank": k, "tour_clusters": len(clusters)})
+                                          "tour_rank": k, "tour_clusters": len(clusters)},
+                                    look=self._look(snapshot, path))
                 return self.current
         return PlanFailure(f"no reachable frontier: {tried} viewpoints along the tour tried"
                            + (f", last: {last.reason}" if last is not None else ""))
+
+    def _look(self, snapshot: PlannerSnapshot, path: Path):
+        """``look_along``: the path's look schedule (:func:`~geoexplore.planning.look.look_schedule`), or None."""
+        cfg = self.config
+        if not cfg.look_along:
+            return None
+        t = self._gain_targets(snapshot)
+        if t is None or t.bits is None:
+            return None
+        from geoexplore.planning.look import look_schedule
+
+        return look_schedule(path, snapshot.yaw, cfg.v_max, cfg.tour_yaw_rate or cfg.yaw_rate_max, snapshot.map, t,
+                             cfg.look)
 
     def score(self, snapshot, cands):
         # optimistic: the straight-line distance is a lower bound of the path length

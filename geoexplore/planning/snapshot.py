@@ -123,12 +123,17 @@ class Path:
         The frontier this path leads to (None for non-frontier paths such as random walks).
     info : dict
         Free-form diagnostics (planner name, planning time, score...). Not compared.
+    look : (s, yaw) or None
+        Where the camera should face on the way (a follower without SLAM to protect reads it):
+        ``s`` (m,) arc lengths along the path, metres, increasing; ``yaw`` (m,) headings, radians,
+        from each station on. None: face the direction of travel. Not compared.
     """
 
     waypoints: np.ndarray
     yaws: np.ndarray
     frontier_id: int | None = None
     info: dict = field(default_factory=dict, compare=False)
+    look: tuple | None = field(default=None, compare=False)
 
     def __post_init__(self):
         W = as_points(self.waypoints, "waypoints")
@@ -140,6 +145,13 @@ class Path:
         object.__setattr__(self, "waypoints", _frozen(W))
         object.__setattr__(self, "yaws", _frozen(Y))
         object.__setattr__(self, "info", dict(self.info))
+        if self.look is not None:
+            s_, y_ = (np.ascontiguousarray(a, dtype=np.float64).ravel() for a in self.look)
+            if s_.shape != y_.shape or not (np.isfinite(s_).all() and np.isfinite(y_).all()) \
+                    or (len(s_) > 1 and not (np.diff(s_) > 0).all()) or (len(s_) and s_[0] < 0):
+                raise PlanningError(f"look must be (s, yaw) of equal length, finite, s >= 0 and increasing, "
+                                    f"got shapes {s_.shape} and {y_.shape}")
+            object.__setattr__(self, "look", (_frozen(s_), _frozen(y_)))
 
     def __bool__(self) -> bool:
         return True
