@@ -26,6 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from geoexplore.geometry.transforms import invert
 from geoexplore.slam import backend
 from geoexplore.slam.ba_worker import BASolution
 
@@ -112,13 +113,6 @@ def solve(problem: GlobalBAProblem) -> BASolution:
     return BASolution.from_result(res, pt_ids, [res.point_xyz[p] for p in pt_ids.tolist()])
 
 
-def _inv(T):
-    out = np.eye(4)
-    out[:3, :3] = T[:3, :3].T
-    out[:3, 3] = -T[:3, :3].T @ T[:3, 3]
-    return out
-
-
 def keyframe_corrections(gba_poses: dict, now_poses: dict, parent_of: Callable[[int], int | None]) -> dict:
     """World corrections ``W_k = T_k_new^-1 T_k_now`` of every keyframe in ``now_poses`` (rigid, (4, 4)).
 
@@ -142,7 +136,7 @@ def keyframe_corrections(gba_poses: dict, now_poses: dict, parent_of: Callable[[
     W: dict[int, np.ndarray] = {}
     for k, T in gba_poses.items():
         if k in now_poses:
-            W[k] = _inv(np.asarray(T, np.float64)) @ now_poses[k]
+            W[k] = invert(np.asarray(T, np.float64)) @ now_poses[k]
     unresolved: set[int] = set()  # chains found to reach no GBA keyframe
 
     def resolve(k):
@@ -211,11 +205,11 @@ def repose_corrections(m, W: dict, gba_xyz: dict, new_ids, parent_of: Callable[[
         idx = idx[np.fromiter((p in gba_xyz for p in kf.point_ids[idx].tolist()), bool, len(idx))]
         if len(idx) >= min_points:
             xyz = np.array([gba_xyz[p] for p in kf.point_ids[idx].tolist()], np.float64)
-            T0 = kf.T_cam_world @ _inv(W[k])  # the propagated pose is the start
+            T0 = kf.T_cam_world @ invert(W[k])  # the propagated pose is the start
             res = backend.optimize_pose(T0, xyz, kf.features.uv_un[idx], kf.features.levels[idx], K,
                                         scale_factor=m.scale_factor)
             if res.ok:
-                W[k] = _inv(res.T_cam_world) @ kf.T_cam_world
+                W[k] = invert(res.T_cam_world) @ kf.T_cam_world
                 done.add(k)
                 continue
         p = parent_of(k)
@@ -277,7 +271,7 @@ def apply_solution(m, sol: BASolution, parent_of: Callable[[int], int | None], K
             kf.T_cam_world = np.asarray(gba_poses[k], np.float64)
             n_kf += 1
         elif k in W:
-            kf.T_cam_world = now[k] @ _inv(W[k])
+            kf.T_cam_world = now[k] @ invert(W[k])
             n_prop += 1
     n_pt = 0
     for p, X in zip(sol.pt_ids.tolist(), sol.xyz):

@@ -40,6 +40,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from geoexplore.geometry import Sim3
+from geoexplore.geometry.transforms import invert
 from geoexplore.slam import backend, global_ba
 from geoexplore.slam.ba_worker import BundleAdjustRunner
 from geoexplore.slam.bow import KeyframeDatabase, Vocabulary, match_by_bow
@@ -121,13 +122,6 @@ class LoopDetector:
         self.groups = current
         return enough
 
-
-def _inv(T):
-    R, t = T[:3, :3], T[:3, 3]
-    out = np.eye(4)
-    out[:3, :3] = R.T
-    out[:3, 3] = -R.T @ t
-    return out
 
 
 def _update_geometry(m) -> None:
@@ -372,7 +366,7 @@ class LoopCloser:
         group = [kf] + m.covisible(kf)
         group_ids = {g.id for g in group}
         S_cw = S_cl @ backend.sim3_from_T(loop_kf.T_cam_world)
-        T_wc = _inv(kf.T_cam_world)
+        T_wc = invert(kf.T_cam_world)
         corrected = {}
         for g in group:
             S_gc = backend.sim3_from_T(g.T_cam_world @ T_wc)  # rigid, from the uncorrected poses

@@ -19,6 +19,7 @@ import numpy as np
 
 from geoexplore.errors import SlamError
 from geoexplore.geometry.trajectory import Trajectory
+from geoexplore.geometry.transforms import invert
 from geoexplore.slam import backend, global_ba, pose_kernels
 from geoexplore.slam.ba_worker import BundleAdjustRunner
 from geoexplore.slam.config import SlamConfig
@@ -79,13 +80,6 @@ def _cv2_error():
 
     return cv2.error
 
-
-def _inv(T):
-    R, t = T[:3, :3], T[:3, 3]
-    out = np.eye(4)
-    out[:3, :3] = R.T
-    out[:3, 3] = -R.T @ t
-    return out
 
 
 def _check_cv_threads(cv_threads) -> None:
@@ -275,7 +269,7 @@ class Slam:
                 and self._last.T_cam_world is not None:
             # the same world correction as the keyframe's (global_ba.keyframe_corrections), so the motion
             # model predicts the next frame in the corrected map
-            self._last.T_cam_world = self._last.T_cam_world @ _inv(ref_before) @ ref.T_cam_world
+            self._last.T_cam_world = self._last.T_cam_world @ invert(ref_before) @ ref.T_cam_world
         self._cache_keyframes()
 
     def _make_loop_closer(self, m):
@@ -504,7 +498,7 @@ class Slam:
             return self._on_lost(frame, timestamp)
         # tracked
         if self._last is not None and self._last.T_cam_world is not None and self.state != "lost":
-            self._velocity = frame.T_cam_world @ _inv(self._last.T_cam_world)
+            self._velocity = frame.T_cam_world @ invert(self._last.T_cam_world)
         else:
             self._velocity = None
         self._lost_since = None
@@ -529,7 +523,7 @@ class Slam:
                     self._velocity = None
         self.state = state
         self._last = frame
-        result = TrackResult(state, _inv(frame.T_cam_world), n_inl, is_kf, timestamp, self.map_id)
+        result = TrackResult(state, invert(frame.T_cam_world), n_inl, is_kf, timestamp, self.map_id)
         self._record(result, frame)
         return result
 
@@ -638,7 +632,7 @@ class Slam:
         self.state = "ok"
         log.info("frame %d: initialised (%s, %d points, parallax %.1f deg)", self._frame_index, tv.model,
                  tv.n_good, tv.parallax_deg)
-        result = TrackResult("ok", _inv(frame.T_cam_world), int(tv.n_good), True, timestamp, self.map_id)
+        result = TrackResult("ok", invert(frame.T_cam_world), int(tv.n_good), True, timestamp, self.map_id)
         self._record(result, frame)
         return result
 
@@ -710,7 +704,7 @@ class Slam:
                     parent = self._kf_rel[parent][0]
                 pose_parent = m.keyframes[parent].T_cam_world if parent in m.keyframes else self._kf_cache.get(parent)
                 if pose_parent is not None:
-                    self._kf_rel[kid] = (parent, self._kf_cache[kid] @ _inv(pose_parent))
+                    self._kf_rel[kid] = (parent, self._kf_cache[kid] @ invert(pose_parent))
         for kid, kf in m.keyframes.items():
             self._kf_cache[kid] = kf.T_cam_world.copy()
 
@@ -752,7 +746,7 @@ class Slam:
                 T_ref = self._frozen_pose(map_id, ref_id)
             if T_ref is None:
                 continue
-            poses.append(_inv(rel @ T_ref))
+            poses.append(invert(rel @ T_ref))
             ts.append(t)
         return Trajectory(np.asarray(ts, np.float64), np.asarray(poses).reshape(-1, 4, 4))
 
