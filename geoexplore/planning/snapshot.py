@@ -146,6 +146,8 @@ class Path:
         object.__setattr__(self, "yaws", _frozen(Y))
         object.__setattr__(self, "info", dict(self.info))
         if self.look is not None:
+            if not isinstance(self.look, (tuple, list)) or len(self.look) != 2:
+                raise PlanningError(f"look must be a pair (s, yaw), got {type(self.look).__name__}")
             s_, y_ = (np.ascontiguousarray(a, dtype=np.float64).ravel() for a in self.look)
             if s_.shape != y_.shape or not (np.isfinite(s_).all() and np.isfinite(y_).all()) \
                     or (len(s_) > 1 and not (np.diff(s_) > 0).all()) or (len(s_) and s_[0] < 0):

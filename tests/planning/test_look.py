@@ -144,6 +144,8 @@ def test_path_rejects_a_bad_look():
         Path(W, np.zeros(2), look=(np.array([1.0]), np.zeros(2)))
     with pytest.raises(PlanningError, match="look"):
         Path(W, np.zeros(2), look=(np.array([1.0]), np.array([np.nan])))
+    with pytest.raises(PlanningError, match="look"):
+        Path(W, np.zeros(2), look=(np.array([1.0]), np.zeros(1), np.zeros(1)))
 
 
 def _first_yaw_rate(look_along, look):
