@@ -43,7 +43,7 @@ import numpy as np
 
 from geoexplore.errors import SlamError
 from geoexplore.geometry import Sim3
-from geoexplore.slam import backend
+from geoexplore.slam import backend, global_ba
 from geoexplore.slam.bow import KeyframeDatabase, Vocabulary, match_by_bow
 from geoexplore.slam.map import Keyframe, Map
 from geoexplore.slam.sim3_solver import estimate_sim3
@@ -594,23 +594,14 @@ def merge_maps(target: Map, source: Map, S_target_source: Sim3, seam_target_kf: 
 
 
 def _global_ba(m: Map, K, cfg: AtlasConfig, fixed_id: int) -> float:
+    """The merged map's global BA, at once (the loop closer's problem and write-back, keyframes in id order)."""
     t0 = time.perf_counter()
-    obs = _observations(m, sorted(m.keyframes))
-    if not obs:
+    problem = global_ba.build_problem(m, K, cfg.global_ba_iterations, kf_order=sorted(m.keyframes), fixed_id=fixed_id)
+    if problem is None:
         return 0.0
-    pts = {p: m.points[p].xyz for p in {o[1] for o in obs}}
-    res = backend.global_bundle_adjust({k: kf.T_cam_world for k, kf in m.keyframes.items()}, pts, obs, K,
-                                       fixed_kf_ids={fixed_id}, iterations=cfg.global_ba_iterations,
-                                       scale_factor=next(iter(m.keyframes.values())).features.scale_factor)
-    if res.ok:
-        for kid, T in res.kf_poses.items():
-            m.keyframes[kid].T_cam_world = T
-        for p, x in res.point_xyz.items():
-            if p in m.points:
-                m.points[p].xyz = np.asarray(x, np.float64)
-        for kid, p in res.outlier_observations:
-            if p in m.points and kid in m.keyframes:
-                m.erase_observation(m.points[p], m.keyframes[kid])
+    sol = global_ba.solve(problem)
+    if sol.ok:  # every keyframe is in the solution, so nothing follows a parent
+        global_ba.apply_solution(m, sol, parent_of=lambda k: None)
     return 1e3 * (time.perf_counter() - t0)
 
 

@@ -69,15 +69,23 @@ class GlobalBAProblem:
     scale_factor: float
 
 
-def build_problem(m, K, iterations: int) -> GlobalBAProblem | None:
+def build_problem(m, K, iterations: int, kf_order=None, fixed_id: int | None = None) -> GlobalBAProblem | None:
     """The global BA problem of map ``m``: every keyframe and every point a keyframe observes; None if none.
 
-    The gauge is the oldest keyframe (the backend adds the next-oldest for the scale).
+    Parameters
+    ----------
+    kf_order : iterable of int, optional
+        The map's keyframe ids in the order their observations enter the problem (default: the
+        map's own order, the loop closer's; the atlas merge gives them sorted).
+    fixed_id : int, optional
+        The gauge keyframe (default: the oldest; the backend adds the next-oldest for the scale).
     """
-    kf_ids = np.fromiter(m.keyframes, np.int64, len(m.keyframes))
+    order = list(m.keyframes) if kf_order is None else [int(k) for k in kf_order]
+    kf_ids = np.array(order, np.int64)
     rows = []
     pts = m.points
-    for kid, kf in m.keyframes.items():
+    for kid in order:
+        kf = m.keyframes[kid]
         idx = np.flatnonzero(kf.point_ids >= 0)
         pids = kf.point_ids[idx]
         live = np.fromiter(map(pts.__contains__, pids.tolist()), bool, len(pids))
@@ -99,8 +107,9 @@ def build_problem(m, K, iterations: int) -> GlobalBAProblem | None:
     xyz = np.array([pts[p].xyz for p in pt_ids.tolist()], np.float64).reshape(-1, 3)
     poses = np.array([m.keyframes[k].T_cam_world for k in kf_ids.tolist()], np.float64).reshape(-1, 4, 4)
     scale_factor = float(next(iter(m.keyframes.values())).features.scale_factor)
-    return GlobalBAProblem(kf_ids, poses, (int(kf_ids.min()),), pt_ids, xyz, obs, np.asarray(K, np.float64),
-                           int(iterations), scale_factor)
+    fixed = int(kf_ids.min()) if fixed_id is None else int(fixed_id)
+    return GlobalBAProblem(kf_ids, poses, (fixed,), pt_ids, xyz, obs, np.asarray(K, np.float64), int(iterations),
+                           scale_factor)
 
 
 def solve(problem: GlobalBAProblem) -> BASolution:
