@@ -33,6 +33,7 @@ from geoexplore.geometry.cuboid import Cuboid  # noqa: E402
 from geoexplore.geometry.transforms import T_BODY_CAM  # noqa: E402
 from geoexplore.mapping.frontiers import FrontierConfig, FrontierTracker, warmup  # noqa: E402
 from geoexplore.mapping.occupancy import OccupancyMap  # noqa: E402
+from geoexplore.mapping.parallel import threads  # noqa: E402
 from geoexplore.mapping.synthetic import BoxRoom, depth_scan, random_room  # noqa: E402
 from geoexplore.mapping.viewpoints import ViewpointConfig  # noqa: E402
 from geoexplore.planning.policies import PolicyConfig, make_planner  # noqa: E402
@@ -198,7 +199,8 @@ def main():
           f"load average {load0} at the start, {load} at the end (shared with other jobs while measured: "
           f"figures are pessimistic)\n")
     print(f"Per scan: frontier update, then a full replan (goal selection + RRT* + simplification); "
-          f"{args.points} depth points per scan. FUEL (C++): 24 ms per replan.\n")
+          f"{args.points} depth points per scan; kernel threads: {threads()} (GEOEXPLORE_THREADS). "
+          f"FUEL (C++): 24 ms per replan.\n")
     print("| world | voxel | policy | replans | found a path | RRT* runs* | frontier update ms (median) | "
           "goal + RRT* ms (median) | **replan ms (median)** | p90 ms | max ms | replan CPU ms (median) | "
           "median / FUEL's 24 ms |")
@@ -207,7 +209,8 @@ def main():
         print(line)
     print("\n*RRT* runs: replans whose chosen path needed RRT* (the others were straight segments). Wall times are "
           "perf_counter; the CPU column is this process's time.process_time over the same span (frontier update + "
-          "replan), less sensitive to other jobs on the machine.")
+          "replan), less sensitive to other jobs on the machine; it adds up every thread's time, so with kernel "
+          "threads it exceeds the wall time.")
     if args.no_queries:
         return
     print("\nCollision queries on the room map (µs per call):\n")

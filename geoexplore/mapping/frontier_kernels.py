@@ -445,7 +445,7 @@ def unknown_neighbours(keys, kmin, kmax, nb, tkeys, tvals, blocks):
     return out[:m]
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def cluster_targets(keys, offsets, max_targets, kmin, kmax, nb, tkeys, tvals, blocks):
     """Gain targets of several clusters at once: their unknown 6-neighbours inside the domain.
 
@@ -548,7 +548,7 @@ def cluster_targets(keys, offsets, max_targets, kmin, kmax, nb, tkeys, tvals, bl
     return out[:m], t_off
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def frustum_counts(cand, yaw, t_lo, t_hi, targets, R_bc, t_bc, intr, max_range):
     """(c,) int64 upper bound of :func:`~geoexplore.mapping.raycast.view_gains`: the targets in the frustum.
 
@@ -651,7 +651,7 @@ def _gain_at_least(i, need, cand, yaw, t_lo, t_hi, targets, R_bc, t_bc, intr, ma
     return g
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def select_viewpoints(order, group_start, bound, cand, yaw, t_lo, t_hi, targets, R_bc, t_bc, intr, max_range, res,
                       kmin, kmax, nb, tkeys, tvals, blocks, bits, offsets, lower_bounds, unknown_is_obstacle, clearance,
                       k, min_gain):

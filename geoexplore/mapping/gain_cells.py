@@ -15,6 +15,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from geoexplore.mapping.parallel import interleaved
 from geoexplore.mapping.raycast import camera_at, in_view, sight_free_bits
 
 # Slack of the column culls, metres (and pixel-metres for the wedge): far above the rounding of the
@@ -120,10 +121,12 @@ def _view_count(ox, oy, oz, rwc, level, targets, start, origin, nx, ny, cell, in
     return g
 
 
-@njit(cache=True)
 def view_gains_cells(cand, yaw, targets, start, origin, shape, cell, R_bc, t_bc, intr, max_range, res, inv_res,
                      kmin, kmax, bits):
     """(c,) int64: for each viewpoint, the binned targets it sees (``view_gains``' count over all of them).
+
+    The viewpoints are split over the kernel threads (:mod:`geoexplore.mapping.parallel`);
+    each count is the serial kernel's.
 
     Parameters
     ----------
@@ -139,6 +142,14 @@ def view_gains_cells(cand, yaw, targets, start, origin, shape, cell, R_bc, t_bc,
         Metres. ``res``, ``inv_res``, ``kmin``, ``kmax``, ``bits``: the map's voxel size and
         domain, and :func:`~geoexplore.mapping.raycast.free_bits`.
     """
+    return interleaved(_view_gains_cells, (cand, yaw), (targets, start, origin, shape, cell, R_bc, t_bc, intr,
+                                                       max_range, res, inv_res, kmin, kmax, bits))
+
+
+@njit(cache=True, nogil=True)
+def _view_gains_cells(cand, yaw, targets, start, origin, shape, cell, R_bc, t_bc, intr, max_range, res, inv_res,
+                      kmin, kmax, bits):
+    """:func:`view_gains_cells` over one part of the viewpoints (releases the GIL)."""
     nc = cand.shape[0]
     out = np.zeros(nc, np.int64)
     r2max = max_range * max_range

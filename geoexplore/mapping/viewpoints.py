@@ -15,6 +15,7 @@ import numpy as np
 from geoexplore.errors import MappingError
 from geoexplore.geometry import ARDRONE_FRONT, PinholeCamera
 from geoexplore.geometry.transforms import T_BODY_CAM
+from geoexplore.mapping.parallel import cuts, interleaved, n_parts, run_parts
 
 
 @dataclass(frozen=True)
@@ -161,6 +162,22 @@ def _bits_or_empty(view) -> np.ndarray:
     return _NO_BITS if bits is None else bits
 
 
+def _cluster_targets(all_keys: np.ndarray, offsets: np.ndarray, max_targets: int, view):
+    """:func:`~geoexplore.mapping.frontier_kernels.cluster_targets` with the clusters split over the
+    kernel threads in contiguous runs of about equal voxel counts (the same arrays as one call)."""
+    from geoexplore.mapping import frontier_kernels as fk
+
+    args = (max_targets, view._kmin, view._kmax, view._nb, view._tkeys, view._tvals, view._blocks)
+    b = cuts(np.diff(offsets), n_parts(offsets.shape[0] - 1))
+    parts = run_parts(fk.cluster_targets, [(all_keys[offsets[a]:offsets[c]], offsets[a:c + 1] - offsets[a], *args)
+                                           for a, c in zip(b[:-1], b[1:]) if c > a])
+    if len(parts) == 1:
+        return parts[0]
+    base = np.cumsum([0] + [p[1][-1] for p in parts[:-1]])
+    t_off = np.concatenate([[0]] + [p[1][1:] + s for p, s in zip(parts, base)]).astype(np.int64)
+    return np.concatenate([p[0] for p in parts]), t_off
+
+
 def viewpoints_for_clusters(view, keys_list, config: ViewpointConfig | None = None,
                             camera: PinholeCamera | None = None, T_body_cam: np.ndarray | None = None) -> list:
     """:func:`viewpoints_for_cluster` for many clusters at once (one pass of each kernel).
@@ -186,8 +203,7 @@ def viewpoints_for_clusters(view, keys_list, config: ViewpointConfig | None = No
     sizes = np.array([k.shape[0] for k in keys_list], dtype=np.int64)
     offsets = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
     all_keys = np.ascontiguousarray(np.concatenate(keys_list))
-    tk, t_off = fk.cluster_targets(all_keys, offsets, int(cfg.max_targets),
-                                   view._kmin, view._kmax, view._nb, view._tkeys, view._tvals, view._blocks)
+    tk, t_off = _cluster_targets(all_keys, offsets, int(cfg.max_targets), view)
     # clusters without an unknown neighbour have no viewpoint
     live = np.flatnonzero(np.diff(t_off) > 0)
     if live.size == 0:
@@ -213,7 +229,7 @@ def viewpoints_for_clusters(view, keys_list, config: ViewpointConfig | None = No
     t_bc = np.ascontiguousarray(Tbc[:3, 3])
     t_lo = np.ascontiguousarray(t_off[owner])
     t_hi = np.ascontiguousarray(t_off[owner + 1])
-    bound = fk.frustum_counts(cand, yaw, t_lo, t_hi, targets, R_bc, t_bc, intr, float(cfg.max_range))
+    bound = interleaved(fk.frustum_counts, (cand, yaw, t_lo, t_hi), (targets, R_bc, t_bc, intr, float(cfg.max_range)))
     near = np.linalg.norm(cand - centroids[owner], axis=1)
     idx = np.arange(cand.shape[0])
     by_bound = np.lexsort((idx, near, -bound, owner))
@@ -222,10 +238,13 @@ def viewpoints_for_clusters(view, keys_list, config: ViewpointConfig | None = No
         off, lb = view._offsets(cfg.clearance)
     else:
         off, lb = np.zeros((0, 3), np.int64), np.zeros(0)
-    gain = fk.select_viewpoints(by_bound, group_start, bound, cand, yaw, t_lo, t_hi, targets, R_bc, t_bc, intr,
-                                float(cfg.max_range), res, view._kmin, view._kmax, view._nb, view._tkeys,
-                                view._tvals, view._blocks, _bits_or_empty(view), off, lb, bool(cfg.unknown_is_obstacle),
-                                float(cfg.clearance), int(cfg.max_viewpoints), int(cfg.min_gain))
+    tail = (bound, cand, yaw, t_lo, t_hi, targets, R_bc, t_bc, intr, float(cfg.max_range), res, view._kmin,
+            view._kmax, view._nb, view._tkeys, view._tvals, view._blocks, _bits_or_empty(view), off, lb,
+            bool(cfg.unknown_is_obstacle), float(cfg.clearance), int(cfg.max_viewpoints), int(cfg.min_gain))
+    # clusters are independent: contiguous runs of them per thread, each part's gains -1 outside its clusters
+    b = cuts(np.diff(group_start), n_parts(live.size))
+    gain = np.maximum.reduce(run_parts(fk.select_viewpoints, [(by_bound, group_start[a:c + 1], *tail)
+                                                              for a, c in zip(b[:-1], b[1:]) if c > a]))
     # per cluster: best gain first; ties nearer to the centroid, then sampling order (deterministic)
     order = np.lexsort((idx, near, -gain, owner))
     order = order[gain[order] >= max(cfg.min_gain, 0)]
