@@ -22,6 +22,8 @@ from geoexplore.mapping.raycast import camera_at, in_view, sight_free_bits
 # exact tests (~1e-12 here), far below a column, so no pair the exact tests accept is ever skipped.
 _SLACK = 1e-6
 _WEDGE_SLACK = 1e-3
+# what one viewpoint's count costs, µs (testworld replan bench; mapping.parallel.n_parts)
+_GAIN_ROW_US = 20.0
 
 
 def bin_targets_xy(targets: np.ndarray, cell: float):
@@ -143,7 +145,7 @@ def view_gains_cells(cand, yaw, targets, start, origin, shape, cell, R_bc, t_bc,
         domain, and :func:`~geoexplore.mapping.raycast.free_bits`.
     """
     return interleaved(_view_gains_cells, (cand, yaw), (targets, start, origin, shape, cell, R_bc, t_bc, intr,
-                                                       max_range, res, inv_res, kmin, kmax, bits))
+                                                       max_range, res, inv_res, kmin, kmax, bits), _GAIN_ROW_US)
 
 
 @njit(cache=True, nogil=True)

@@ -23,8 +23,8 @@ from geoexplore.errors import MappingError
 
 ENV_THREADS = "GEOEXPLORE_THREADS"
 MAX_THREADS = 8
-# A part below this many rows is not worth a thread (~30 µs to hand over, a row costs ~20 µs).
-MIN_ROWS_PER_PART = 16
+# A part is worth a thread when it runs at least this long (a hand-over costs ~30 µs).
+MIN_PART_US = 300.0
 
 _pool: ThreadPoolExecutor | None = None
 _pool_size = 0
@@ -47,10 +47,20 @@ def threads() -> int:
     return max(1, min(MAX_THREADS, cpus))
 
 
-def n_parts(n_rows: int) -> int:
-    """How many parts ``n_rows`` rows are cut into: one per thread, each of at least
-    ``MIN_ROWS_PER_PART`` rows."""
-    return max(1, min(threads(), n_rows // MIN_ROWS_PER_PART))
+def n_parts(n_rows: int, row_us: float) -> int:
+    """How many parts ``n_rows`` rows of about ``row_us`` µs each are cut into: one per thread,
+    each worth at least ``MIN_PART_US``."""
+    return max(1, min(threads(), int(n_rows * row_us // MIN_PART_US) if MIN_PART_US > 0 else n_rows))
+
+
+def _forget_pool():
+    """In a forked child the pool's threads do not exist: start a new pool there."""
+    global _pool, _pool_size, _pool_lock
+    _pool, _pool_size, _pool_lock = None, 0, threading.Lock()
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_forget_pool)
 
 
 def _executor(workers: int) -> ThreadPoolExecutor:
@@ -76,7 +86,7 @@ def run_parts(fn, arg_lists: list) -> list:
     return [first, *rest]
 
 
-def interleaved(kernel, rows: tuple, shared: tuple) -> np.ndarray:
+def interleaved(kernel, rows: tuple, shared: tuple, row_us: float) -> np.ndarray:
     """``kernel(*rows, *shared)`` for a kernel with one output value per row, rows split i::k.
 
     Parameters
@@ -85,12 +95,14 @@ def interleaved(kernel, rows: tuple, shared: tuple) -> np.ndarray:
         The row arguments (first axis n), passed first.
     shared : tuple
         The remaining arguments, the same for every part.
+    row_us : float
+        About what a row costs, µs (:func:`n_parts`).
 
     Neighbouring rows (viewpoints of one cluster) cost alike, so taking every k-th row
     balances the parts better than contiguous blocks.
     """
     n = rows[0].shape[0]
-    k = n_parts(n)
+    k = n_parts(n, row_us)
     if k == 1:
         return kernel(*rows, *shared)
     outs = run_parts(kernel, [tuple(np.ascontiguousarray(r[p::k]) for r in rows) + tuple(shared) for p in range(k)])

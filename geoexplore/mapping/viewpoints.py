@@ -152,6 +152,11 @@ def viewpoints_for_cluster(view, keys, config: ViewpointConfig | None = None, ca
     return viewpoints_for_clusters(view, [keys], config, camera, T_body_cam)[0]
 
 
+# what a row of each split kernel costs, µs (testworld replan bench; mapping.parallel.n_parts)
+_CLUSTER_TARGETS_US = 120.0
+_FRUSTUM_US = 0.6
+_SELECT_US = 80.0
+
 _NO_BITS = np.zeros(0, np.uint8)
 _NO_BITS.flags.writeable = False
 
@@ -168,7 +173,7 @@ def _cluster_targets(all_keys: np.ndarray, offsets: np.ndarray, max_targets: int
     from geoexplore.mapping import frontier_kernels as fk
 
     args = (max_targets, view._kmin, view._kmax, view._nb, view._tkeys, view._tvals, view._blocks)
-    b = cuts(np.diff(offsets), n_parts(offsets.shape[0] - 1))
+    b = cuts(np.diff(offsets), n_parts(offsets.shape[0] - 1, _CLUSTER_TARGETS_US))
     parts = run_parts(fk.cluster_targets, [(all_keys[offsets[a]:offsets[c]], offsets[a:c + 1] - offsets[a], *args)
                                            for a, c in zip(b[:-1], b[1:]) if c > a])
     if len(parts) == 1:
@@ -229,7 +234,8 @@ def viewpoints_for_clusters(view, keys_list, config: ViewpointConfig | None = No
     t_bc = np.ascontiguousarray(Tbc[:3, 3])
     t_lo = np.ascontiguousarray(t_off[owner])
     t_hi = np.ascontiguousarray(t_off[owner + 1])
-    bound = interleaved(fk.frustum_counts, (cand, yaw, t_lo, t_hi), (targets, R_bc, t_bc, intr, float(cfg.max_range)))
+    bound = interleaved(fk.frustum_counts, (cand, yaw, t_lo, t_hi), (targets, R_bc, t_bc, intr, float(cfg.max_range)),
+                        _FRUSTUM_US)
     near = np.linalg.norm(cand - centroids[owner], axis=1)
     idx = np.arange(cand.shape[0])
     by_bound = np.lexsort((idx, near, -bound, owner))
@@ -242,7 +248,7 @@ def viewpoints_for_clusters(view, keys_list, config: ViewpointConfig | None = No
             view._kmax, view._nb, view._tkeys, view._tvals, view._blocks, _bits_or_empty(view), off, lb,
             bool(cfg.unknown_is_obstacle), float(cfg.clearance), int(cfg.max_viewpoints), int(cfg.min_gain))
     # clusters are independent: contiguous runs of them per thread, each part's gains -1 outside its clusters
-    b = cuts(np.diff(group_start), n_parts(live.size))
+    b = cuts(np.diff(group_start), n_parts(live.size, _SELECT_US))
     gain = np.maximum.reduce(run_parts(fk.select_viewpoints, [(by_bound, group_start[a:c + 1], *tail)
                                                               for a, c in zip(b[:-1], b[1:]) if c > a]))
     # per cluster: best gain first; ties nearer to the centroid, then sampling order (deterministic)

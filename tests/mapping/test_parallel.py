@@ -50,6 +50,28 @@ def test_run_parts_keeps_the_order_and_waits_for_every_part():
         parallel.run_parts(fails, [(0,), (1,)])
 
 
+@settings(max_examples=50, deadline=None)
+@given(n=st.integers(1, 40), threads=st.integers(1, 5))
+def test_interleaved_parts_join_into_the_serial_output(n, threads):
+    rows = np.arange(n) * 7 % 11
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv(parallel.ENV_THREADS, str(threads))
+        mp.setattr(parallel, "MIN_PART_US", 0.0)
+        got = parallel.interleaved(lambda r, w: np.stack([r * w, -r], axis=1), (rows,), (2,), row_us=1.0)
+        np.testing.assert_array_equal(got, np.stack([rows * 2, -rows], axis=1))
+
+
+def test_a_forked_child_runs_split_kernels_too(monkeypatch):
+    """The parent's pool threads do not survive a fork; the child must not wait for them forever."""
+    import multiprocessing as mp
+
+    monkeypatch.setenv(parallel.ENV_THREADS, "2")
+    assert parallel.run_parts(pow, [(2, 3), (3, 2)]) == [8, 9]  # the parent's pool exists now
+    ctx = mp.get_context("fork")
+    with ctx.Pool(1) as pool:
+        assert pool.apply_async(parallel.run_parts, (pow, [(2, 5), (5, 2)])).get(timeout=60) == [32, 25]
+
+
 def _scene(seed):
     rng = np.random.default_rng(seed)
     room = random_room(rng, size=(6.0, 5.0, 2.5), n_boxes=4)
@@ -91,7 +113,7 @@ def test_viewpoints_and_gains_are_the_same_for_any_thread_count(monkeypatch, see
     monkeypatch.setenv(parallel.ENV_THREADS, "1")
     ref_vps, ref_gains = run()
     assert sum(map(len, ref_vps)) >= 3 and (ref_gains > 0).any()  # not an equality of empty results
-    monkeypatch.setattr(parallel, "MIN_ROWS_PER_PART", 1)
+    monkeypatch.setattr(parallel, "MIN_PART_US", 0.0)
     for n in ("2", "3", "7"):
         monkeypatch.setenv(parallel.ENV_THREADS, n)
         vps, gains = run()
