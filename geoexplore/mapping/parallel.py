@@ -7,7 +7,7 @@ join the parts in order. The result is the serial one bit for bit, whatever the 
 count and the timing, so a seeded run stays reproducible.
 
 Threads and not numba's ``prange``: a parallel region inside the kernels measured slower
-than serial on the 2-core machine (session 10), while two plain threads over interleaved
+than serial on the 2-core machine (sessions 5 and 10), while two plain threads over interleaved
 rows ran the visible gain 1.8x faster (12 -> 6.6 ms on the testworld replan bench).
 """
 
