@@ -13,7 +13,8 @@ case), then the drone is moved up to 1.5 m along the new path. Three rows of wor
   1.5-5 m with a 10 m gain range).
 
 FUEL reports 24 ms per replan (Zhou et al. 2021, C++); the target here is a median <= 50 ms.
-Run: ``python benchmarks/bench_replan.py [--steps N] [--quick] [--worlds room,tw01,tw02] [--resolution R]``.
+Run: ``python benchmarks/bench_replan.py [--steps N] [--quick] [--worlds room,tw01,tw02] [--resolution R]
+[--repeat N]``.
 """
 
 import argparse
@@ -105,12 +106,20 @@ def run(world: BoxRoom, omega: Cuboid, start, policy: str, steps: int, n_points:
     return np.array([r[:4] for r in rows]), [r[4] for r in rows], [r[5] for r in rows], m
 
 
-def summarise(name, res, policy, t, ok, methods):
-    ms = 1000 * t
+def summarise(name, res, policy, runs, ok, methods):
+    """One table row; ``runs`` holds the (steps, 4) times of each replay (the same replans every time).
+
+    With several replays each median column is the median of the replays' medians (this VM's speed
+    drifts from minute to minute), and the replan cell adds their range."""
+    ms = [1000 * t for t in runs]
+    med = np.median([np.median(m, axis=0) for m in ms], axis=0)
+    p90 = np.median([np.percentile(m[:, 2], 90) for m in ms])
+    per_run = [float(np.median(m[:, 2])) for m in ms]
+    spread = f" ({min(per_run):.1f}–{max(per_run):.1f} over {len(ms)} replays)" if len(ms) > 1 else ""
     n_rrt = sum(1 for x in methods if x == "rrt*")
-    return (f"| {name} | {res:g} m | {policy} | {len(t)} | {np.mean(ok):.0%} | {n_rrt} | {np.median(ms[:, 0]):.1f} | "
-            f"{np.median(ms[:, 1]):.1f} | **{np.median(ms[:, 2]):.1f}** | {np.percentile(ms[:, 2], 90):.1f} | "
-            f"{ms[:, 2].max():.1f} | {np.median(ms[:, 3]):.1f} | {np.median(ms[:, 2]) / 24.0:.2f} |")
+    return (f"| {name} | {res:g} m | {policy} | {len(ms[0])} | {np.mean(ok):.0%} | {n_rrt} | {med[0]:.1f} | "
+            f"{med[1]:.1f} | **{med[2]:.1f}**{spread} | {p90:.1f} | "
+            f"{max(m[:, 2].max() for m in ms):.1f} | {med[3]:.1f} | {med[2] / 24.0:.2f} |")
 
 
 def bench_queries(world: BoxRoom, omega: Cuboid, start, n=2000):
@@ -162,7 +171,11 @@ def main():
     ap.add_argument("--resolution", type=float, default=None,
                     help="override every row's voxel size, metres")
     ap.add_argument("--no-queries", action="store_true", help="skip the collision query table")
+    ap.add_argument("--repeat", type=int, default=1,
+                    help="replay each row this many times; medians of the replays' medians (default 1)")
     args = ap.parse_args()
+    if args.repeat < 1:
+        ap.error(f"--repeat must be >= 1, got {args.repeat}")
     steps = 10 if args.quick else args.steps
     rng = np.random.default_rng(7)
     room = random_room(rng, size=(8.0, 8.0, 4.0), n_boxes=6)
@@ -189,8 +202,11 @@ def main():
         name, world, omega, start, res, kw = rows[key]
         res = args.resolution or res
         for policy in args.policies.split(","):
-            t, ok, methods, m = run(world, omega, start, policy, steps, args.points, seed=1, resolution=res, **kw)
-            lines.append(summarise(name, res, policy, t, ok, methods))
+            runs = []
+            for _ in range(args.repeat):
+                t, ok, methods, m = run(world, omega, start, policy, steps, args.points, seed=1, resolution=res, **kw)
+                runs.append(t)
+            lines.append(summarise(name, res, policy, runs, ok, methods))
             print(f"  {name} {policy}: map {m.count_occupied()} occupied / {m.count_free()} free voxels",
                   file=sys.stderr)
 
