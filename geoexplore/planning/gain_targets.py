@@ -73,9 +73,8 @@ def gain_targets(snapshot: PlannerSnapshot, max_targets: int, view_range: float 
         return None
     # Only a sample of ``max_targets`` targets is ray cast, so a sample of the frontier voxels
     # (4x that many, evenly in key order) is expanded; the target count is scaled back to all of them.
-    sizes = np.array([len(k) for k in keys], dtype=np.int64)
-    n_all = int(sizes.sum())
     K = np.concatenate(keys)
+    n_all = len(K)
     if n_all > 4 * max_targets:
         # one copy of every key and a gather beat slicing each of hundreds of frontiers (0.4 against 2.9 ms)
         K = K[np.linspace(0, n_all - 1, 4 * max_targets).round().astype(np.int64)]

@@ -123,7 +123,6 @@ class LoopDetector:
         return enough
 
 
-
 def _update_geometry(m) -> None:
     """Normals and scale-invariance ranges of all points, vectorised when the map offers it."""
     if hasattr(m, "update_points_geometry"):

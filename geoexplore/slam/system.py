@@ -81,7 +81,6 @@ def _cv2_error():
     return cv2.error
 
 
-
 def _check_cv_threads(cv_threads) -> None:
     if cv_threads is not None and (isinstance(cv_threads, bool) or not isinstance(cv_threads, int) or cv_threads < 0):
         raise SlamError(f"SlamConfig.cv_threads must be None or an int >= 0, got {cv_threads!r}")
