@@ -112,10 +112,10 @@ def summarise(name, res, policy, runs, ok, methods):
     With several replays each median column is the median of the replays' medians (this VM's speed
     drifts from minute to minute), and the replan cell adds their range."""
     ms = [1000 * t for t in runs]
-    med = np.median([np.median(m, axis=0) for m in ms], axis=0)
+    per_run = np.array([np.median(m, axis=0) for m in ms])  # (replays, 4) medians
+    med = np.median(per_run, axis=0)
     p90 = np.median([np.percentile(m[:, 2], 90) for m in ms])
-    per_run = [float(np.median(m[:, 2])) for m in ms]
-    spread = f" ({min(per_run):.1f}–{max(per_run):.1f} over {len(ms)} replays)" if len(ms) > 1 else ""
+    spread = f" ({per_run[:, 2].min():.1f}–{per_run[:, 2].max():.1f} over {len(ms)} replays)" if len(ms) > 1 else ""
     n_rrt = sum(1 for x in methods if x == "rrt*")
     return (f"| {name} | {res:g} m | {policy} | {len(ms[0])} | {np.mean(ok):.0%} | {n_rrt} | {med[0]:.1f} | "
             f"{med[1]:.1f} | **{med[2]:.1f}**{spread} | {p90:.1f} | "
