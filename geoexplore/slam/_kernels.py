@@ -241,6 +241,57 @@ def triangulation_search(lines, uv2, thr2, level1, level2, epi_ok, words1, words
     return _unique_targets(bq[:k], bc[:k], bd[:k], n2)
 
 
+@njit(cache=True)
+def bow_descend(words, node_words, children, levels, fv_depth):
+    """Each descriptor's path down a vocabulary tree: the nearest child by Hamming at every level.
+
+    Replaces the level-by-level numpy descent of :meth:`geoexplore.slam.bow.Vocabulary._descend`
+    (the first of equally near children wins, as ``argmin`` picks it).
+
+    Parameters
+    ----------
+    words : (n, 4) uint64
+        The descriptors.
+    node_words : (N, 4) uint64
+        The tree's node descriptors.
+    children : (N, k) int32
+        Child node ids, -1 where a node has fewer (a leaf has none).
+    levels, fv_depth : int
+
+    Returns
+    -------
+    leaf : (n,) int64
+        The leaf each descriptor reaches.
+    at_depth : (n,) int64
+        The node it passes at depth ``fv_depth`` (0 where it never gets there).
+    """
+    n = words.shape[0]
+    k = children.shape[1]
+    leaf = np.zeros(n, np.int64)
+    at_depth = np.zeros(n, np.int64)
+    for i in range(n):
+        cur = 0
+        at = 0
+        for depth in range(1, levels + 1):
+            if children[cur, 0] >= 0:
+                best = -1
+                best_d = np.int64(1) << 30
+                for j in range(k):
+                    c = children[cur, j]
+                    if c < 0:
+                        continue
+                    d = _hamming(words, i, node_words, c)
+                    if d < best_d:
+                        best_d = d
+                        best = c
+                cur = best
+            if depth == fv_depth:
+                at = cur
+        leaf[i] = cur
+        at_depth[i] = at
+    return leaf, at_depth
+
+
 def warm_up() -> None:
     """Load the compiled kernels now (numba's first dispatch costs ~1 s of CPU once per process).
 
@@ -255,3 +306,4 @@ def warm_up() -> None:
         r.flags.writeable = not ro
         projection_search(uv, words, lv, r, uv, words, lv, lv.copy(), np.zeros(2, np.bool_), -1, 1, 100.0, 0.9, 16.0)
     triangulation_search(np.zeros((2, 3)), uv, np.ones(2), lv, lv, np.ones(2, np.bool_), words, words, 50.0, 0.6)
+    bow_descend(words, words, np.full((2, 2), -1, np.int32), 1, 1)

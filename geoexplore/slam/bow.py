@@ -235,23 +235,13 @@ class Vocabulary:
 
     # -------------------------------------------------------------------------------------------
     def _descend(self, desc: np.ndarray, fv_depth: int):
-        d64 = desc.view(np.uint64)
-        n = len(desc)
-        cur = np.zeros(n, np.int64)
-        at_depth = np.zeros(n, np.int64)
-        node64 = self.node_desc.view(np.uint64)
-        for depth in range(1, self.levels + 1):
-            ch = self.node_children[cur]  # (n, k)
-            has = ch[:, 0] >= 0
-            if not has.any():
-                break
-            rows = np.flatnonzero(has)
-            c = ch[rows]
-            dist = np.bitwise_count(d64[rows, None, :] ^ node64[np.maximum(c, 0)]).sum(-1, dtype=np.int32)
-            dist[c < 0] = 1 << 20
-            cur[rows] = c[np.arange(len(rows)), np.argmin(dist, axis=1)]
-            if depth == fv_depth:
-                at_depth = cur.copy()
+        """(leaf, node at depth ``fv_depth``) of each descriptor: (n,) int64 node ids each."""
+        from geoexplore.slam._kernels import bow_descend
+
+        cur, at_depth = bow_descend(np.ascontiguousarray(desc).view(np.uint64),
+                                    np.ascontiguousarray(self.node_desc).view(np.uint64),
+                                    np.ascontiguousarray(self.node_children, np.int32), int(self.levels),
+                                    int(fv_depth))
         if fv_depth > self.levels or fv_depth <= 0:
             at_depth = cur.copy()
         # branches that end above fv_depth keep their leaf as the node

@@ -185,15 +185,14 @@ class LocalMapper:
             ok &= ~((ratio_dist * ratio_factor < ratio_oct) | (ratio_dist > ratio_oct * ratio_factor))
             log.debug("kf %d nb %d: baseline/depth %.4f, %d matches, %d pass the checks", kf.id, nb.id,
                       baseline / depths, len(i1), int(ok.sum()))
-            for j in np.flatnonzero(ok).tolist():
-                a, b = int(i1[j]), int(i2[j])
-                if kf.point_ids[a] >= 0 or nb.point_ids[b] >= 0:
-                    continue
-                mp = m.add_point(X[j], kf, a)
-                m.add_observation(mp, nb, b)
-                self.touched.add(mp.id)
-                self.recent.append(mp.id)
-                created += 1
+            sel = np.flatnonzero(ok)
+            a, b = i1[sel], i2[sel]
+            # a keypoint an earlier neighbour gave a point is skipped (matches are one to one per neighbour)
+            free = (kf.point_ids[a] < 0) & (nb.point_ids[b] < 0)
+            ids = m.add_points(X[sel[free]], kf, a[free], nb, b[free])
+            self.touched.update(ids)
+            self.recent.extend(ids)
+            created += len(ids)
         return created
 
     def _is_sparse(self, kf: Keyframe) -> bool:
@@ -362,6 +361,7 @@ class LocalMapper:
             return None
         # every observation of the local points as flat arrays, in the order of the point set
         plist = list(point_ids)
+        pids = np.asarray(plist, np.int64)
         owner, obs_kid, obs_kp = m._observation_arrays([m.points[p] for p in plist])
         outside = ~np.isin(obs_kid, np.fromiter(local_ids, np.int64, len(local_ids)))
         out_k, out_n = np.unique(obs_kid[outside], return_counts=True)
@@ -384,7 +384,7 @@ class LocalMapper:
         # rows (kf_id, pt_id, u, v, level), as the backend reads them (float64)
         obs = np.empty((len(obs_kid), 5))
         obs[:, 0] = obs_kid
-        obs[:, 1] = np.asarray(plist, np.int64)[owner[use]]
+        obs[:, 1] = pids[owner[use]]
         for k in np.unique(obs_kid).tolist():
             sel = obs_kid == k
             f = m.keyframes[k].features
@@ -392,8 +392,7 @@ class LocalMapper:
             obs[sel, 4] = f.levels[obs_kp[sel]]
         kf_ids = np.array(sorted(all_ids), np.int64)
         problem = BAProblem(kf_ids, np.array([m.keyframes[k].T_cam_world for k in kf_ids.tolist()], np.float64),
-                            tuple(fixed_ids), np.asarray(plist, np.int64),
-                            np.array([m.points[p].xyz for p in plist], np.float64).reshape(-1, 3), obs, self.K,
+                            tuple(fixed_ids), pids, m.gather(pids, "xyz")[0], obs, self.K,
                             int(self.cfg.ba_iterations))
         return problem, point_ids, local_ids
 
@@ -403,9 +402,7 @@ class LocalMapper:
         for k, T in zip(sol.kf_ids.tolist(), sol.poses):
             if k in local_ids and k in m.keyframes:
                 m.keyframes[k].T_cam_world = np.array(T, np.float64)
-        for p, X in zip(sol.pt_ids.tolist(), sol.xyz):
-            if p in m.points:
-                m.points[p].xyz = np.array(X, np.float64)
+        m.set_positions(sol.pt_ids, sol.xyz)
         for kid, p in sol.outliers.tolist():
             mp = m.points.get(p)
             kf_o = m.keyframes.get(kid)
@@ -419,42 +416,37 @@ class LocalMapper:
         m = self.map
         culled = 0
         # ORB-SLAM checks every covisible keyframe; the local window is where new redundancy appears
-        pts, kfs = m.points, m.keyframes
-        levels: dict[int, list] = {}  # keyframe id -> keypoint levels as a list (numpy scalar reads are slow)
-
-        def level_list(kid):
-            lv = levels.get(kid)
-            if lv is None:
-                lv = levels[kid] = kfs[kid].features.levels.tolist()
-            return lv
-
         for nb in m.covisible(kf, self.cfg.ba_window):
             if nb.id == 0 or nb.id == kf.id:
                 continue
-            pids = np.flatnonzero(nb.point_ids >= 0)
-            nb_levels = level_list(nb.id)
-            n_pts, n_red = 0, 0
-            for idx, pid in zip(pids.tolist(), nb.point_ids[pids].tolist()):
-                mp = pts.get(pid)
-                if mp is None:
-                    continue
-                n_pts += 1
-                if len(mp.observations) > 3:
-                    lvl = nb_levels[idx] + 1
-                    n_obs = 0
-                    for kid, j in mp.observations.items():
-                        if kid == nb.id or kid not in kfs:
-                            continue
-                        if level_list(kid)[j] <= lvl:
-                            n_obs += 1
-                            if n_obs >= 3:
-                                break
-                    if n_obs >= 3:
-                        n_red += 1
+            n_pts, n_red = self.redundancy(nb)
             if n_pts and n_red > self.cfg.kf_cull_redundancy * n_pts:
                 m.erase_keyframe(nb)
                 culled += 1
         return culled
+
+    def redundancy(self, kf: Keyframe) -> tuple[int, int]:
+        """(points of ``kf``, those seen by >= 3 other keyframes at the same, finer or next coarser level).
+
+        ORB-SLAM's ``KeyFrameCulling`` count; only points with more than 3 observations (those of
+        erased keyframes included) can be redundant.
+        """
+        m = self.map
+        pts, kfs = m.points, m.keyframes
+        idx = np.flatnonzero(kf.point_ids >= 0)
+        idx = idx[np.fromiter(map(pts.__contains__, kf.point_ids[idx].tolist()), bool, len(idx))]
+        if len(idx) == 0:
+            return 0, 0
+        kf_pts = [pts[p] for p in kf.point_ids[idx].tolist()]
+        many = np.fromiter(map(len, (mp.observations for mp in kf_pts)), np.intp, len(idx)) > 3
+        owner, kid, kp = m._observation_arrays([mp for mp, y in zip(kf_pts, many.tolist()) if y])
+        rows = np.flatnonzero(many)[owner]  # observation -> row of its point in idx
+        lv = np.empty(len(kid), np.int64)
+        for k in np.unique(kid).tolist():
+            sel = kid == k
+            lv[sel] = kfs[k].features.levels[kp[sel]]
+        finer = (kid != kf.id) & (lv <= kf.features.levels[idx[rows]] + 1)
+        return len(idx), int((np.bincount(rows[finer], minlength=len(idx)) >= 3).sum())
 
     def _flush_touched(self) -> None:
         self.map.update_points(sorted(self.touched))

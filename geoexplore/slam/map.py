@@ -47,11 +47,22 @@ class MapPoint:
                  "visible", "found", "first_kf", "bad", "ref_kf", "_table")
 
     def __init__(self, pid: int, xyz, descriptor, first_kf: int):
+        self._fill(pid, np.asarray(xyz, np.float64).reshape(3).copy(), np.asarray(descriptor, np.uint8).copy(),
+                   np.zeros(3), first_kf)
+
+    @classmethod
+    def _owned(cls, pid: int, xyz: np.ndarray, descriptor: np.ndarray, normal: np.ndarray, first_kf: int):
+        """A point from arrays it may keep as they are ((3,) float64, (32,) uint8, (3,) float64)."""
+        mp = cls.__new__(cls)
+        mp._fill(pid, xyz, descriptor, normal, first_kf)
+        return mp
+
+    def _fill(self, pid, xyz, descriptor, normal, first_kf) -> None:
         self.id = pid
         self._table = None
-        self._xyz = np.asarray(xyz, np.float64).reshape(3).copy()
-        self._descriptor = np.asarray(descriptor, np.uint8).copy()
-        self._normal = np.zeros(3)
+        self._xyz = xyz
+        self._descriptor = descriptor
+        self._normal = normal
         self._min_distance = 0.0
         self._max_distance = np.inf
         self.observations: dict[int, int] = {}
@@ -285,6 +296,41 @@ class Map:
         self.add_observation(mp, kf, kp_index)
         return mp
 
+    def add_points(self, xyz, kf: Keyframe, kp, other: Keyframe, kp_other) -> list:
+        """Points triangulated between two keyframes, at keypoints that have none: their ids, ascending.
+
+        The same as :meth:`add_point` at ``kf``'s keypoint ``kp[i]`` and :meth:`add_observation` at
+        ``other``'s ``kp_other[i]``, point by point, without the per-point array copies.
+
+        Parameters
+        ----------
+        xyz : (n, 3) float
+        kp, kp_other : (n,) int
+            Distinct keypoints of ``kf`` and of ``other`` without a map point.
+        """
+        kp = np.asarray(kp, np.int64).reshape(-1)
+        kp_other = np.asarray(kp_other, np.int64).reshape(-1)
+        n = len(kp)
+        if n == 0:
+            return []
+        if (kf.point_ids[kp] >= 0).any() or (other.point_ids[kp_other] >= 0).any():
+            raise ValueError("add_points: a keypoint already has a map point")
+        xyz = np.array(np.asarray(xyz, np.float64).reshape(n, 3))  # owned: each point keeps a row
+        desc = kf.features.descriptors[kp]  # fancy indexing: a copy
+        normal = np.zeros((n, 3))
+        ids = list(range(self._next_pt, self._next_pt + n))
+        self._next_pt += n
+        pts = self.points
+        a, b = kf.id, other.id
+        for pid, x, d, nrm, i, j in zip(ids, xyz, desc, normal, kp.tolist(), kp_other.tolist()):
+            mp = MapPoint._owned(pid, x, d, nrm, a)
+            mp.observations[a] = i
+            mp.observations[b] = j
+            pts[pid] = mp
+        kf.point_ids[kp] = ids
+        other.point_ids[kp_other] = ids
+        return ids
+
     def add_observation(self, mp: MapPoint, kf: Keyframe, kp_index: int) -> None:
         if kf.id in mp.observations:
             return
@@ -400,10 +446,11 @@ class Map:
             Keyframe id and keypoint index.
         """
         kfs = self.keyframes
-        counts = np.fromiter(map(len, (mp.observations for mp in pts)), np.intp, len(pts))
+        obs = [mp.observations for mp in pts]
+        counts = np.fromiter(map(len, obs), np.intp, len(obs))
         total = int(counts.sum())
-        kid = np.fromiter(chain.from_iterable(mp.observations for mp in pts), np.int64, total)
-        kp = np.fromiter(chain.from_iterable(mp.observations.values() for mp in pts), np.int64, total)
+        kid = np.fromiter(chain.from_iterable(obs), np.int64, total)
+        kp = np.fromiter(chain.from_iterable(map(dict.values, obs)), np.int64, total)
         owner = np.repeat(np.arange(len(pts)), counts)
         if total and len(kfs) and int(kid.max()) >= 0:
             present = np.zeros(max(int(kid.max()), max(kfs)) + 1, bool)
@@ -423,6 +470,29 @@ class Map:
             C[k] = kf._center
         return C
 
+    def set_positions(self, ids, xyz) -> None:
+        """Move many points at once (a bundle adjustment's write-back); ids not in the map are skipped.
+
+        The same as assigning ``points[i].xyz`` one by one, but the table's rows are written
+        with the new positions instead of being marked stale, so the next :meth:`gather` does not
+        refill them from the objects one by one.
+
+        Parameters
+        ----------
+        ids : (n,) int
+        xyz : (n, 3) float
+        """
+        ids = np.asarray(ids, np.int64).reshape(-1)
+        pts = self.points
+        keep = np.fromiter(map(pts.__contains__, ids.tolist()), bool, len(ids))
+        ids = ids[keep]
+        xyz = np.array(np.asarray(xyz, np.float64).reshape(-1, 3)[keep])  # owned: the objects keep rows of it
+        for p, row in zip(ids.tolist(), xyz):
+            pts[p]._xyz = row
+        t = self.table
+        inside = ids < len(t.valid)
+        t.xyz[ids[inside]] = xyz[inside]  # a stale or unread row is refilled from its object anyway
+
     def update_points_geometry(self, ids) -> None:
         """Vectorised normal and scale-invariance range of many points (after a bundle adjustment).
 
@@ -431,14 +501,16 @@ class Map:
         range comes from the distance to the reference keyframe and its keypoint's level.
         """
         pts = [self.points[i] for i in ids if i in self.points]
-        if not pts:
-            return
-        kfs = self.keyframes
-        owner, kid, kp = self._observation_arrays(pts)
+        if pts:
+            self._update_geometry(pts, np.fromiter([mp.id for mp in pts], np.int64, len(pts)),
+                                  *self._observation_arrays(pts))
+
+    def _update_geometry(self, pts: list, pid: np.ndarray, owner, kid, kp) -> None:
+        """:meth:`update_points_geometry` of ``pts`` (ids ``pid``) from their :meth:`_observation_arrays`."""
         if len(owner) == 0:
             return
+        kfs = self.keyframes
         C = self._centers_by_id()
-        pid = np.fromiter([mp.id for mp in pts], np.int64, len(pts))
         (xyz,) = self.gather(pid, "xyz")
         dirs = xyz[owner] - C[kid]
         dirs /= np.maximum(np.sqrt((dirs * dirs).sum(1)), 1e-12)[:, None]
@@ -486,9 +558,9 @@ class Map:
         if not pts:
             return
         pid = np.fromiter([mp.id for mp in pts], np.int64, len(pts))
-        self.update_points_geometry(pid.tolist())
         kfs = self.keyframes
         owner, kid, kp = self._observation_arrays(pts)
+        self._update_geometry(pts, pid, owner, kid, kp)
         # the observations' descriptors, fetched one keyframe at a time
         flat = np.empty((len(owner), 32), np.uint8)
         for k in np.unique(kid).tolist():

@@ -257,7 +257,7 @@ def test_update_points_equals_per_point_reference(seed):
 
 @settings(max_examples=30, deadline=None)
 @given(ops=st.lists(st.tuples(st.sampled_from(["xyz", "descriptor", "normal", "max_distance", "min_distance",
-                                               "gather", "add", "erase"]),
+                                               "gather", "add", "erase", "move", "triangulate"]),
                               st.integers(0, 10_000)), min_size=1, max_size=40))
 def test_point_table_never_disagrees_with_the_objects(ops):
     m, kfs, pts = _scene_map(3, seed=1)
@@ -279,6 +279,13 @@ def test_point_table_never_disagrees_with_the_objects(ops):
                 m.add_point(rng.normal(size=3), kfs[0], int(free[k % len(free)]))
         elif op == "erase":
             m.erase_point(p)
+        elif op == "move":  # a bundle adjustment's write-back, with an id that is gone
+            some = ids[k % len(ids):][:5] + [10**6]
+            m.set_positions(some, rng.normal(size=(len(some), 3)))
+        elif op == "triangulate":
+            a = np.flatnonzero(kfs[0].point_ids < 0)[:3]
+            b = np.flatnonzero(kfs[1].point_ids < 0)[: len(a)]
+            m.add_points(rng.normal(size=(len(b), 3)), kfs[0], a[: len(b)], kfs[1], b)
         else:
             m.gather(ids[: k % len(ids) + 1], "xyz")
     ids = sorted(m.points)
@@ -297,3 +304,123 @@ def test_points_inserted_by_hand_are_read_from_the_objects():
     assert xyz.tolist() == [[1.0, 2.0, 3.0]] and dmax.tolist() == [4.0]
     mp.xyz = np.array([0.0, 0.0, 1.0])
     assert m.gather([5], "xyz")[0].tolist() == [[0.0, 0.0, 1.0]]
+
+
+def test_add_points_equals_point_by_point():
+    # the triangulation's bulk creation against add_point + add_observation, attribute by attribute
+    maps = [_scene_map(3, seed=4) for _ in range(2)]
+    rng = np.random.default_rng(4)
+    a = np.flatnonzero(maps[0][1][0].point_ids < 0)[:40]
+    b = rng.permutation(np.flatnonzero(maps[0][1][2].point_ids < 0))[: len(a)]
+    X = rng.normal(size=(len(a), 3))
+    (m0, k0, _), (m1, k1, _) = maps
+    made = []
+    for x, i, j in zip(X, a.tolist(), b.tolist()):
+        mp = m0.add_point(x, k0[0], i)
+        m0.add_observation(mp, k0[2], j)
+        made.append(mp.id)
+    ids = m1.add_points(X, k1[0], a, k1[2], b)
+    assert ids == made and m0._next_pt == m1._next_pt
+    for kf0, kf1 in zip(k0, k1):
+        assert np.array_equal(kf0.point_ids, kf1.point_ids)
+    for i in ids:
+        p0, p1 = m0.points[i], m1.points[i]
+        assert list(p0.observations.items()) == list(p1.observations.items())
+        for name in ("xyz", "descriptor", "normal", "min_distance", "max_distance", "visible", "found", "first_kf",
+                     "ref_kf", "bad"):
+            assert np.array_equal(getattr(p0, name), getattr(p1, name)), name
+    assert m1.add_points(np.zeros((0, 3)), k1[0], [], k1[2], []) == []
+    with pytest.raises(ValueError, match="already has a map point"):
+        m1.add_points(X[:1], k1[0], a[:1], k1[2], b[:1])
+
+
+def test_set_positions_equals_assigning_each():
+    (m0, _, _), (m1, _, _) = _scene_map(3, seed=5), _scene_map(3, seed=5)
+    ids = sorted(m0.points)
+    m0.gather(ids, "xyz")
+    m1.gather(ids, "xyz")  # rows read before the move, as tracking has
+    some = ids[::4] + [10**6]
+    X = np.random.default_rng(5).normal(size=(len(some), 3))
+    for p, x in zip(some, X):
+        if p in m0.points:
+            m0.points[p].xyz = np.array(x)
+    m1.set_positions(some, X)
+    X[:] = 0.0  # the map owns what it stored
+    assert np.array_equal(m0.gather(ids, "xyz")[0], m1.gather(ids, "xyz")[0])
+    assert np.array_equal(np.array([m0.points[i].xyz for i in ids]), np.array([m1.points[i].xyz for i in ids]))
+
+
+def _ref_redundancy(m: Map, kf) -> tuple:
+    """The former per-point loop of LocalMapper.cull_keyframes."""
+    n_pts = n_red = 0
+    for idx, pid in enumerate(kf.point_ids.tolist()):
+        mp = m.points.get(pid) if pid >= 0 else None
+        if mp is None:
+            continue
+        n_pts += 1
+        if len(mp.observations) > 3:
+            lvl = int(kf.features.levels[idx]) + 1
+            n_obs = sum(1 for k, j in mp.observations.items()
+                        if k != kf.id and k in m.keyframes and int(m.keyframes[k].features.levels[j]) <= lvl)
+            n_red += n_obs >= 3
+    return n_pts, n_red
+
+
+@settings(max_examples=15, deadline=None)
+@given(seed=st.integers(0, 1000), n_views=st.integers(5, 8), drop=st.integers(0, 7))
+def test_keyframe_redundancy_equals_per_point_reference(seed, n_views, drop):
+    import dataclasses
+
+    from geoexplore.slam.local_mapping import LocalMapper
+
+    m, kfs, _ = _scene_map(n_views, seed=seed)
+    rng = np.random.default_rng(seed)
+    for kf in kfs:  # scattered levels, so the scale condition decides both ways
+        kf.features = dataclasses.replace(kf.features, levels=rng.integers(0, 8, len(kf.features)).astype(np.int32))
+    if drop < n_views:
+        m.erase_keyframe(kfs[drop])
+    mapper = LocalMapper(m, np.eye(3))
+    for kf in m.keyframes.values():
+        assert mapper.redundancy(kf) == _ref_redundancy(m, kf)
+
+
+def _ref_descend(voc, desc, fv_depth):
+    """The former level-by-level numpy descent of Vocabulary._descend."""
+    d64 = desc.view(np.uint64)
+    cur = np.zeros(len(desc), np.int64)
+    at_depth = np.zeros(len(desc), np.int64)
+    node64 = voc.node_desc.view(np.uint64)
+    for depth in range(1, voc.levels + 1):
+        ch = voc.node_children[cur]
+        has = ch[:, 0] >= 0
+        if not has.any():
+            break
+        rows = np.flatnonzero(has)
+        c = ch[rows]
+        dist = np.bitwise_count(d64[rows, None, :] ^ node64[np.maximum(c, 0)]).sum(-1, dtype=np.int32)
+        dist[c < 0] = 1 << 20
+        cur[rows] = c[np.arange(len(rows)), np.argmin(dist, axis=1)]
+        if depth == fv_depth:
+            at_depth = cur.copy()
+    if fv_depth > voc.levels or fv_depth <= 0:
+        at_depth = cur.copy()
+    shallow = voc.node_depth[cur] < fv_depth
+    at_depth[shallow] = cur[shallow]
+    return cur, at_depth
+
+
+@settings(max_examples=20, deadline=None)
+@given(seed=st.integers(0, 10_000), k=st.integers(2, 6), levels=st.integers(1, 4), n=st.integers(1, 300))
+def test_bow_descent_equals_numpy_reference(seed, k, levels, n):
+    from geoexplore.slam.bow import Vocabulary
+
+    rng = np.random.default_rng(seed)
+    # few distinct training descriptors: unbalanced trees, leaves at several depths, ties
+    base = rng.integers(0, 256, (max(k, 12), 32), dtype=np.uint8)
+    train = [base[rng.integers(0, len(base), 40)] for _ in range(3)]
+    voc = Vocabulary.train(train, k=k, levels=levels, rng=seed)
+    desc = np.concatenate([base[rng.integers(0, len(base), n // 2)],
+                           rng.integers(0, 256, (n - n // 2, 32), dtype=np.uint8)])
+    for fv in range(0, levels + 2):
+        for got, want in zip(voc._descend(desc, fv), _ref_descend(voc, desc, fv)):
+            assert np.array_equal(got, want)
