@@ -88,7 +88,7 @@ def build_problem(m, K, iterations: int, kf_order=None, fixed_id: int | None = N
         kf = m.keyframes[kid]
         idx = np.flatnonzero(kf.point_ids >= 0)
         pids = kf.point_ids[idx]
-        live = np.fromiter(map(pts.__contains__, pids.tolist()), bool, len(pids))
+        live = m.has_points(pids)
         idx, pids = idx[live], pids[live]
         if len(idx) == 0:
             continue

@@ -204,7 +204,7 @@ class LocalMapper:
 
     def _median_depth(self, kf: Keyframe) -> float:
         ids = kf.point_ids[kf.point_ids >= 0]
-        ids = ids[np.fromiter(map(self.map.points.__contains__, ids.tolist()), bool, len(ids))]
+        ids = ids[self.map.has_points(ids)]
         if len(ids) == 0:
             return float("nan")
         (xyz,) = self.map.gather(ids, "xyz")
@@ -336,7 +336,7 @@ class LocalMapper:
         """
         m = self.map
         idx = np.flatnonzero(kf.point_ids >= 0)
-        idx = idx[np.fromiter((p in m.points for p in kf.point_ids[idx].tolist()), bool, len(idx))]
+        idx = idx[m.has_points(kf.point_ids[idx])]
         if len(idx) < 15:
             return
         xyz = np.array([m.points[p].xyz for p in kf.point_ids[idx].tolist()], np.float64)
@@ -385,11 +385,7 @@ class LocalMapper:
         obs = np.empty((len(obs_kid), 5))
         obs[:, 0] = obs_kid
         obs[:, 1] = pids[owner[use]]
-        for k in np.unique(obs_kid).tolist():
-            sel = obs_kid == k
-            f = m.keyframes[k].features
-            obs[sel, 2:4] = f.uv_un[obs_kp[sel]]
-            obs[sel, 4] = f.levels[obs_kp[sel]]
+        m.keypoint_values(obs_kid, obs_kp, uv_un=obs[:, 2:4], levels=obs[:, 4])
         kf_ids = np.array(sorted(all_ids), np.int64)
         problem = BAProblem(kf_ids, np.array([m.keyframes[k].T_cam_world for k in kf_ids.tolist()], np.float64),
                             tuple(fixed_ids), pids, m.gather(pids, "xyz")[0], obs, self.K,
@@ -432,9 +428,9 @@ class LocalMapper:
         erased keyframes included) can be redundant.
         """
         m = self.map
-        pts, kfs = m.points, m.keyframes
+        pts = m.points
         idx = np.flatnonzero(kf.point_ids >= 0)
-        idx = idx[np.fromiter(map(pts.__contains__, kf.point_ids[idx].tolist()), bool, len(idx))]
+        idx = idx[m.has_points(kf.point_ids[idx])]
         if len(idx) == 0:
             return 0, 0
         kf_pts = [pts[p] for p in kf.point_ids[idx].tolist()]
@@ -442,9 +438,7 @@ class LocalMapper:
         owner, kid, kp = m._observation_arrays([mp for mp, y in zip(kf_pts, many.tolist()) if y])
         rows = np.flatnonzero(many)[owner]  # observation -> row of its point in idx
         lv = np.empty(len(kid), np.int64)
-        for k in np.unique(kid).tolist():
-            sel = kid == k
-            lv[sel] = kfs[k].features.levels[kp[sel]]
+        m.keypoint_values(kid, kp, levels=lv)
         finer = (kid != kf.id) & (lv <= kf.features.levels[idx[rows]] + 1)
         return len(idx), int((np.bincount(rows[finer], minlength=len(idx)) >= 3).sum())
 

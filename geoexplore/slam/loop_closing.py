@@ -196,8 +196,7 @@ class LoopCloser:
         pids = kf.point_ids
         valid = pids >= 0
         if valid.any():
-            valid[valid] = np.fromiter((p in self.map.points for p in pids[valid].tolist()), bool,
-                                       int(valid.sum()))
+            valid[valid] = self.map.has_points(pids[valid])
         return valid, pids
 
     # --- main entry --------------------------------------------------------------------------------

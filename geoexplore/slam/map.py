@@ -462,6 +462,20 @@ class Map:
             owner, kid, kp = owner[keep], kid[keep], kp[keep]
         return owner, kid, kp
 
+    def keypoint_values(self, kid: np.ndarray, kp: np.ndarray, **out: np.ndarray) -> None:
+        """Fill each ``out[name][i]`` with ``keyframes[kid[i]].features.<name>[kp[i]]``, one gather per keyframe.
+
+        For observation arrays (:meth:`_observation_arrays`): ``out`` maps an :class:`OrbFeatures`
+        field (``"levels"``, ``"uv_un"``, ``"descriptors"``, ...) to an array (or a view) with one
+        row per observation, which is written in place.
+        """
+        kfs = self.keyframes
+        for k in np.unique(kid).tolist():
+            sel = kid == k
+            f = kfs[k].features
+            for name, arr in out.items():
+                arr[sel] = getattr(f, name)[kp[sel]]
+
     def _centers_by_id(self) -> np.ndarray:
         """(max id + 1, 3) camera centres indexed by keyframe id (rows of absent ids are zero)."""
         kfs = self.keyframes
@@ -469,6 +483,11 @@ class Map:
         for k, kf in kfs.items():
             C[k] = kf._center
         return C
+
+    def has_points(self, ids) -> np.ndarray:
+        """(n,) bool: which of the point ids ``ids`` are still in the map."""
+        ids = np.asarray(ids).reshape(-1)
+        return np.fromiter(map(self.points.__contains__, ids.tolist()), bool, len(ids))
 
     def set_positions(self, ids, xyz) -> None:
         """Move many points at once (a bundle adjustment's write-back); ids not in the map are skipped.
@@ -484,7 +503,7 @@ class Map:
         """
         ids = np.asarray(ids, np.int64).reshape(-1)
         pts = self.points
-        keep = np.fromiter(map(pts.__contains__, ids.tolist()), bool, len(ids))
+        keep = self.has_points(ids)
         ids = ids[keep]
         xyz = np.array(np.asarray(xyz, np.float64).reshape(-1, 3)[keep])  # owned: the objects keep rows of it
         for p, row in zip(ids.tolist(), xyz):
@@ -509,7 +528,6 @@ class Map:
         """:meth:`update_points_geometry` of ``pts`` (ids ``pid``) from their :meth:`_observation_arrays`."""
         if len(owner) == 0:
             return
-        kfs = self.keyframes
         C = self._centers_by_id()
         (xyz,) = self.gather(pid, "xyz")
         dirs = xyz[owner] - C[kid]
@@ -525,9 +543,9 @@ class Map:
         ref_kp = np.zeros(len(pts), np.int64)
         ref_kp[owner[ref_obs]] = kp[ref_obs]
         lv = np.zeros(len(pts), np.int64)
-        for k in np.unique(ref[has_ref]).tolist():
-            sel = has_ref & (ref == k)
-            lv[sel] = kfs[k].features.levels[ref_kp[sel]]
+        lv_ref = np.zeros(int(has_ref.sum()), np.int64)
+        self.keypoint_values(ref[has_ref], ref_kp[has_ref], levels=lv_ref)
+        lv[has_ref] = lv_ref
         sf_pow = np.array([self.scale_factor**level for level in range(max(self.n_levels, int(lv.max()) + 1))])
         d = xyz - C[np.where(has_ref, ref, 0)]
         dmax = np.sqrt((d * d).sum(1)) * sf_pow[lv]
@@ -558,14 +576,11 @@ class Map:
         if not pts:
             return
         pid = np.fromiter([mp.id for mp in pts], np.int64, len(pts))
-        kfs = self.keyframes
         owner, kid, kp = self._observation_arrays(pts)
         self._update_geometry(pts, pid, owner, kid, kp)
         # the observations' descriptors, fetched one keyframe at a time
         flat = np.empty((len(owner), 32), np.uint8)
-        for k in np.unique(kid).tolist():
-            sel = kid == k
-            flat[sel] = kfs[k].features.descriptors[kp[sel]]
+        self.keypoint_values(kid, kp, descriptors=flat)
         counts = np.bincount(owner, minlength=len(pts))
         start = np.concatenate([[0], np.cumsum(counts)[:-1]])
         chosen = np.zeros(len(pts), np.int64)

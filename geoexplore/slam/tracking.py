@@ -135,11 +135,6 @@ def gather_points(points: list, *fields: str):
     return out
 
 
-def _alive(map_: Map, pids: np.ndarray) -> np.ndarray:
-    """(n,) bool: which point ids are still in the map."""
-    return np.fromiter(map(map_.points.__contains__, pids.tolist()), bool, len(pids))
-
-
 def optimize_frame_pose(frame: Frame, map_: Map, K: np.ndarray, T_init: np.ndarray, cfg: TrackingConfig,
                         min_inliers: int = 10, rounds: int | None = None):
     """Pose-only optimisation of ``frame`` over its matches; marks outliers and drops them.
@@ -150,7 +145,7 @@ def optimize_frame_pose(frame: Frame, map_: Map, K: np.ndarray, T_init: np.ndarr
     """
     idx = frame.matched()
     pids = frame.point_ids[idx]
-    keep = _alive(map_, pids)
+    keep = map_.has_points(pids)
     frame.point_ids[idx[~keep]] = -1
     idx, pids = idx[keep], pids[keep]
     if len(idx) < min_inliers:
@@ -181,7 +176,7 @@ def track_with_motion_model(frame: Frame, last: Frame, velocity: np.ndarray, map
     T_pred = velocity @ last.T_cam_world
     idx = np.flatnonzero((last.point_ids >= 0) & ~last.outlier)
     pids = last.point_ids[idx]
-    alive = _alive(map_, pids)
+    alive = map_.has_points(pids)
     idx, pids = idx[alive], pids[alive]
     if len(pids) < cfg.min_motion_matches:
         return backend.PoseOptResult(T_pred, np.zeros(0, bool), 0, False, "too few points in the last frame")
@@ -281,7 +276,7 @@ def search_local_points(frame: Frame, kfs: list, map_: Map, K, bounds: ImageBoun
     ordered = allp[np.sort(first)]
     ordered = ordered[~np.isin(ordered, frame.point_ids[frame.point_ids >= 0])]
     pts = map_.points
-    cand = ordered[_alive(map_, ordered)]
+    cand = ordered[map_.has_points(ordered)]
     if len(cand) == 0:
         return 0
     # frustum test in two stages: in front and inside the image from the positions alone, then the
