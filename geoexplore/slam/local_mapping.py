@@ -20,7 +20,7 @@ from geoexplore.slam import backend
 from geoexplore.slam.ba_worker import BAProblem, BundleAdjustRunner
 from geoexplore.slam.config import MappingConfig
 from geoexplore.slam.initializer import triangulate
-from geoexplore.slam.map import Keyframe, Map
+from geoexplore.slam.map import Keyframe, Map, twice_median
 from geoexplore.slam.matching import TH_LOW, search_by_projection, search_for_triangulation
 
 log = logging.getLogger(__name__)
@@ -209,14 +209,19 @@ class LocalMapper:
             return float("nan")
         (xyz,) = self.map.gather(ids, "xyz")
         z = xyz @ kf.T_cam_world[2, :3] + kf.T_cam_world[2, 3]
-        return float(np.median(z))
+        return float(twice_median(z) / 2)
 
     # --- 4. fuse duplicates ------------------------------------------------------------------
-    def fuse(self, kf: Keyframe) -> int:
-        """Project the keyframe's points into its neighbours and merge duplicates (``SearchInNeighbors``)."""
+    def fuse(self, kf: Keyframe, neighbours: list | None = None) -> int:
+        """Project the keyframe's points into its neighbours and merge duplicates (``SearchInNeighbors``).
+
+        With ``neighbours`` given (the keyframe's best covisible ones, taken before the fusion) the
+        covisibility graph is left for the caller to update (:meth:`reconnect`); without, it is
+        updated here.
+        """
         m, K = self.map, self.K
         fused = 0
-        nbs = m.covisible(kf, self.cfg.triangulation_neighbours)
+        nbs = m.covisible(kf, self.cfg.triangulation_neighbours) if neighbours is None else neighbours
         pids = [p for p in kf.point_ids[kf.point_ids >= 0].tolist() if p in m.points]
         for nb in nbs:
             if not pids:
@@ -248,14 +253,14 @@ class LocalMapper:
             lv = m.predict_levels(dist[ok], dmax[ok])
             (desc_vi,) = m.gather(cand_ids[vi], "descriptor")
             q, c = search_by_projection(uv[vi], desc_vi, lv, f.uv_un, f.descriptors, f.levels,
-                                        3.0 * f.scale_factor**lv, max_dist=TH_LOW, ratio=1.0, level_window=(-1, 1))
-            for qq, cc in zip(q.tolist(), c.tolist()):
+                                        3.0 * f.scale_factor**lv, tree=f.tree, max_dist=TH_LOW, ratio=1.0,
+                                        level_window=(-1, 1))
+            # reprojection check at the keypoint's level (chi2 5.991), for all matches at once
+            du = uv[vi[q]] - f.uv_un[c]
+            near = (du * du).sum(1) <= 5.991 * f.scale_factor ** (2 * f.levels[c])
+            for qq, cc in zip(q[near].tolist(), c[near].tolist()):
                 mp = m.points.get(cand[vi[qq]])
                 if mp is None:
-                    continue
-                # reprojection check at the keypoint's level (chi2 5.991)
-                du = uv[vi[qq]] - f.uv_un[cc]
-                if du @ du > 5.991 * f.scale_factor ** (2 * f.levels[cc]):
                     continue
                 other = nb.point_ids[cc]
                 if other >= 0 and other in m.points:
@@ -267,11 +272,17 @@ class LocalMapper:
                     m.add_observation(mp, nb, cc)
                     self.touched.add(mp.id)
                 fused += 1
-        for nb in nbs:
+        if neighbours is None:
+            self.reconnect(kf, nbs)
+        return fused
+
+    def reconnect(self, kf: Keyframe, neighbours: list) -> None:
+        """Recount the covisibility edges of the fused neighbours, then of ``kf`` (in that order)."""
+        m = self.map
+        for nb in neighbours:
             if nb.id in m.keyframes:
                 m.update_connections(nb)
         m.update_connections(kf)
-        return fused
 
     # --- 5. local BA -------------------------------------------------------------------------
     def bundle_adjust(self, kf: Keyframe):
@@ -455,20 +466,28 @@ class LocalMapper:
         culled = self.cull_points(kf)
         created = self.create_points(kf)
         self._flush_touched()
-        fused = self.fuse(kf)
+        neighbours = self.map.covisible(kf, self.cfg.triangulation_neighbours)
+        fused = self.fuse(kf, neighbours)
         ba_ms = 0.0
         self.n_keyframes_seen += 1
         run_ba = (self.local_ba and len(self.map.keyframes) > 2
                   and self.n_keyframes_seen % max(self.cfg.ba_every, 1) == 0)
-        # A deferred BA's problem reads positions and observations, not the descriptors and normals the
-        # flush updates, so it is submitted first and the update overlaps the BA (which lands later, as before).
+        # A deferred BA's problem reads positions, observations and kf's own edges, not the descriptors
+        # and normals the flush updates nor the neighbours' edges, so it is submitted first and that
+        # work overlaps the BA (which lands later, as before). kf's edges are recounted from its own
+        # points alone, so counting them before the neighbours' and again after leaves the graph as
+        # the neighbours-then-kf order does. An inline BA erases outliers, so it waits for both.
         deferred = run_ba and self.cfg.ba_lag_frames > 0
-        if not deferred:
+        if deferred:
+            self.map.update_connections(kf)
+        else:
+            self.reconnect(kf, neighbours)
             self._flush_touched()
         if run_ba:
             self.bundle_adjust(kf)
             ba_ms = self.last_ba_ms
         if deferred:
+            self.reconnect(kf, neighbours)
             self._flush_touched()
         kf_culled = self.cull_keyframes(kf) if len(self.map.keyframes) > 3 else 0
         return {"culled_points": culled, "created_points": created, "fused": fused, "ba_ms": ba_ms,

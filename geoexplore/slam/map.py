@@ -15,6 +15,21 @@ from geoexplore.slam.matching import hamming_matrix
 from geoexplore.slam.orb import OrbFeatures
 
 
+def twice_median(a: np.ndarray) -> np.ndarray:
+    """Twice ``np.median(a, axis=-1)``, exactly: the sum of the two middle values (or twice the middle one).
+
+    For integer ``a`` it stays in integers, so it orders and ties as the median does; for floats,
+    halving it gives ``np.median``'s value bit for bit. One ``np.partition``: inside a SLAM run
+    ``np.median``'s own overhead was ~0.1 ms per call, several times the partition's.
+    """
+    k = a.shape[-1]
+    h = k // 2
+    if k % 2:
+        return 2 * np.partition(a, h, axis=-1)[..., h]
+    p = np.partition(a, (h - 1, h), axis=-1)
+    return p[..., h - 1] + p[..., h]
+
+
 class MapPoint:
     """A 3-D landmark and its observations.
 
@@ -592,7 +607,7 @@ class Map:
             D = flat[start[sel][:, None] + np.arange(k)]  # (n_k, k, 32)
             words = D.view(np.uint64)  # (n_k, k, 4)
             H = np.bitwise_count(words[:, :, None, :] ^ words[:, None, :, :]).sum(-1)
-            chosen[sel] = np.argmin(np.median(H, axis=2), axis=1)
+            chosen[sel] = np.argmin(twice_median(H), axis=1)
         has = counts > 0
         rows = (start + chosen)[has]
         desc = flat[rows]

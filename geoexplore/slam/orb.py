@@ -82,6 +82,17 @@ class OrbFeatures:
     def __len__(self) -> int:
         return int(self.uv.shape[0])
 
+    @functools.cached_property
+    def tree(self):
+        """``scipy.spatial.cKDTree`` of ``uv_un``, built on first use (a keyframe reuses its frame's).
+
+        It lives as long as the features (about 34 kB per 1000 keypoints, as much as the descriptors).
+        Featureless images get a tree of one far-away point, so radius queries find nothing.
+        """
+        from scipy.spatial import cKDTree
+
+        return cKDTree(self.uv_un if len(self) else np.full((1, 2), 1e9))
+
     @staticmethod
     def empty(scale_factor: float = 1.2) -> "OrbFeatures":
         z2 = np.zeros((0, 2))

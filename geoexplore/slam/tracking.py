@@ -68,15 +68,11 @@ class Frame:
         self.T_cam_world = None
         self.point_ids = np.full(len(features), -1, np.int64)
         self.outlier = np.zeros(len(features), bool)
-        self._tree = None
 
     @property
     def tree(self):
-        if self._tree is None:
-            from scipy.spatial import cKDTree
-
-            self._tree = cKDTree(self.features.uv_un if len(self.features) else np.zeros((1, 2)) + 1e9)
-        return self._tree
+        """KD-tree of the undistorted keypoints (:attr:`OrbFeatures.tree`)."""
+        return self.features.tree
 
     def matched(self) -> np.ndarray:
         """Keypoint indices with a map point (inliers or not)."""

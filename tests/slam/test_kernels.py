@@ -13,7 +13,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial import cKDTree
 
-from geoexplore.slam.map import Map, MapPoint
+from geoexplore.slam.map import Map, MapPoint, twice_median
 from geoexplore.slam.matching import (
     _order_by,
     _unique_targets,
@@ -424,3 +424,19 @@ def test_bow_descent_equals_numpy_reference(seed, k, levels, n):
     for fv in range(0, levels + 2):
         for got, want in zip(voc._descend(desc, fv), _ref_descend(voc, desc, fv)):
             assert np.array_equal(got, want)
+
+
+@settings(max_examples=80, deadline=None)
+@given(seed=st.integers(0, 10_000), rows=st.integers(1, 6), k=st.integers(1, 40), integer=st.booleans(),
+       ties=st.booleans())
+def test_twice_median_is_twice_numpys_median_exactly(seed, rows, k, integer, ties):
+    rng = np.random.default_rng(seed)
+    if integer:  # Hamming distances, as the distinctive descriptor's medians see them
+        a = rng.integers(0, 4 if ties else 257, size=(rows, k, k)).astype(np.uint64)
+    else:  # depths, as the triangulation's baseline check sees them
+        a = rng.choice([1.5, 2.25, 3.0], size=(rows, k)) if ties else rng.exponential(3.0, size=(rows, k))
+    got = twice_median(a)
+    ref = np.median(a, axis=-1)
+    assert np.array_equal(got / 2, ref)  # bit for bit, both parities
+    if integer:
+        assert got.dtype.kind == "u" and np.array_equal(np.argmin(got, axis=1), np.argmin(ref, axis=1))

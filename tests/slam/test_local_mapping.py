@@ -210,3 +210,80 @@ def test_a_dead_worker_falls_back_to_the_same_inline_result(fresh_ba_pool, caplo
     assert runner.result(runner.submit(problem)).ok  # and it keeps working, inline
     st = runner.stats()
     assert st["count"] == 3 and st["in_worker"] == 1 and st["solve_ms_mean"] > 0
+
+
+# --- the keyframe's steps around a deferred BA -----------------------------------------------------
+def _graph(m):
+    """Every keyframe's covisibility edges in dict order (the order decides ties downstream)."""
+    return {k: list(kf.connections.items()) for k, kf in m.keyframes.items()}
+
+
+class _Recorder:
+    """A real inline BA runner that also keeps the problems submitted to it."""
+
+    def __init__(self):
+        from geoexplore.slam.ba_worker import BundleAdjustRunner
+
+        self.inner = BundleAdjustRunner(worker=False)
+        self.problems = []
+
+    def submit(self, problem):
+        self.problems.append(problem)
+        return self.inner.submit(problem)
+
+    def result(self, fut):
+        return self.inner.result(fut)
+
+
+def _uneven_map(step: float, uneven: bool):
+    """:func:`_slow_sideways_map` with 8 views; ``uneven``: the newer keyframes lost some mapped points.
+
+    Then the new keyframe's edges before fusion rank the oldest keyframes first, and after it (the
+    triangulated points) the newest: the BA window depends on when the edges are counted.
+    """
+    scene, m, kfs, obs = _slow_sideways_map(n_views=8, step=step)
+    if uneven:
+        ids = sorted(m.points)
+        for j, kf in enumerate(kfs[1:-1], start=1):
+            for p in ids[: 10 * j]:
+                if kf.id in m.points[p].observations and len(m.points[p].observations) > 2:
+                    m.erase_observation(m.points[p], kf)
+        for kf in kfs[:-1]:
+            m.update_connections(kf)
+    return scene, m, kfs
+
+
+@pytest.mark.parametrize("step, window, uneven", [(0.05, 3, False), (0.08, 4, False), (0.08, 3, True)])
+def test_deferred_ba_sees_and_leaves_the_graph_of_orb_slams_order(step, window, uneven):
+    # run() submits a deferred BA before recounting the fused neighbours' edges (they overlap the BA).
+    # The submitted problem and the graph left after it must equal ORB-SLAM's order: fuse, recount the
+    # neighbours' and then the keyframe's edges, build the problem.
+    cfg = MappingConfig(ba_lag_frames=3, ba_window=window, triangulation_neighbours=5)
+
+    scene, m_ref, kfs_ref = _uneven_map(step, uneven)
+    ref = LocalMapper(m_ref, scene.camera.K, cfg, runner=_Recorder())
+    new = kfs_ref[-1]
+    ref.process_keyframe(new)
+    ref.cull_points(new)
+    assert ref.create_points(new) > 0
+    ref._flush_touched()
+    graph_before_fuse = _graph(m_ref)
+    assert ref.fuse(new) > 0  # without neighbours given, fuse recounts the edges itself
+    assert _graph(m_ref) != graph_before_fuse  # fusion changed the edges: the order can matter
+    ref_problem = ref._ba_problem(new)[0]
+    ref._flush_touched()
+    ref.cull_keyframes(new)
+    ref_graph = _graph(m_ref)
+
+    if uneven:  # the case where counting the keyframe's edges before the fusion would pick another window
+        assert [k.id for k in m_ref.covisible(new, window - 1)] != [0, 1][: window - 1]
+    scene, m, kfs = _uneven_map(step, uneven)
+    recorder = _Recorder()
+    mapper = LocalMapper(m, scene.camera.K, cfg, runner=recorder)
+    mapper.run(kfs[-1])
+    assert mapper.busy and len(recorder.problems) == 1
+    got = recorder.problems[0]
+    for name in ("kf_ids", "poses", "pt_ids", "xyz", "observations"):
+        assert np.array_equal(getattr(got, name), getattr(ref_problem, name)), name
+    assert got.fixed_ids == ref_problem.fixed_ids
+    assert _graph(m) == ref_graph
