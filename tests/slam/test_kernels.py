@@ -12,6 +12,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
 
 from geoexplore.slam.map import Map, MapPoint, twice_median
 from geoexplore.slam.matching import (
@@ -143,15 +144,18 @@ def test_projection_search_breaks_ties_like_the_tree():
 
 
 # --- triangulation search --------------------------------------------------------------------
-@settings(max_examples=40, deadline=None)
+@settings(max_examples=80, deadline=None)
 @given(seed=st.integers(0, 10_000), n1=st.integers(0, 120), n2=st.integers(0, 120), epipole=st.booleans(),
-       ratio=st.sampled_from([0.6, 0.9, 1.0]))
-def test_triangulation_search_equals_opencv_reference(seed, n1, n2, epipole, ratio):
+       ratio=st.sampled_from([0.6, 0.9, 1.0]), geometry=st.sampled_from(["sideways", "general", "none"]),
+       size=st.sampled_from([200.0, 640.0, 20_000.0]))
+def test_triangulation_search_equals_opencv_reference(seed, n1, n2, epipole, ratio, geometry, size):
+    # epipolar lines in every direction ("general") and without one (F = 0, "none"), and keypoints
+    # spread far beyond an image
     rng = np.random.default_rng(seed)
     protos = rng.integers(0, 256, (8, 32), dtype=np.uint8)
 
     def feats(n):
-        f = _features(rng, n)
+        f = _features(rng, n, size=size)
         desc = protos[rng.integers(0, len(protos), n)].copy() if n else f.descriptors
         if n:
             flips = rng.random((n, 32)) < 0.03
@@ -159,16 +163,93 @@ def test_triangulation_search_equals_opencv_reference(seed, n1, n2, epipole, rat
         return OrbFeatures(f.uv, f.uv_un, f.levels, f.angles, f.responses, desc, 1.2)
 
     f1, f2 = feats(n1), feats(n2)
-    # a sideways camera pair: horizontal epipolar lines
-    K = np.array([[200.0, 0, 100], [0, 200.0, 100], [0, 0, 1]])
-    t = np.array([0.3, 0.02 * rng.normal(), 0.0])
+    K = np.array([[200.0, 0, size / 2], [0, 200.0, size / 2], [0, 0, 1]])
+    if geometry == "sideways":  # horizontal epipolar lines
+        R, t = np.eye(3), np.array([0.3, 0.02 * rng.normal(), 0.0])
+    else:
+        R = Rotation.from_rotvec(rng.normal(0, 0.3, 3)).as_matrix()
+        t = rng.normal(0, 1.0, 3)
     tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
     Ki = np.linalg.inv(K)
-    F21 = Ki.T @ tx @ Ki
+    F21 = Ki.T @ tx @ R @ Ki if geometry != "none" else np.zeros((3, 3))
     free1, free2 = rng.random(n1) < 0.8, rng.random(n2) < 0.8
-    epi = rng.uniform(0, 200, 2) if epipole else None
+    epi = rng.uniform(0, size, 2) if epipole else None
     got = search_for_triangulation(f1, f2, free1, free2, F21, epi, 1.2, ratio=ratio)
     ref = ref_search_for_triangulation(f1, f2, free1, free2, F21, epi, 1.2, ratio=ratio)
+    assert np.array_equal(got[0], ref[0]) and np.array_equal(got[1], ref[1])
+
+
+def ref_triangulation_search_dense(lines, uv2, thr2, level1, level2, epi_ok, words1, words2, max_dist, ratio):
+    """The kernel's contract in plain Python: every pair tested in index order."""
+    pop = np.vectorize(int.bit_count)
+    bq, bc, bd = [], [], []
+    for i, (la, lb, lc) in enumerate(lines.tolist()):
+        den = max(la * la + lb * lb, 1e-12)
+        b1 = b2 = np.inf
+        best = -1
+        for j in range(len(uv2)):
+            if abs(int(level1[i]) - int(level2[j])) > 1 or not epi_ok[j]:
+                continue
+            num = la * uv2[j, 0] + lb * uv2[j, 1] + lc
+            if not (num * num / den < thr2[j]):
+                continue
+            d = float(pop((words1[i] ^ words2[j]).astype(object)).sum())
+            if d < b1:
+                b2, b1, best = b1, d, j
+            elif d < b2:
+                b2 = d
+        if best >= 0 and b1 <= max_dist and not (b1 > ratio * b2):
+            bq.append(i), bc.append(best), bd.append(b1)
+    keep = {}
+    for t, (c, d) in enumerate(zip(bc, bd)):
+        if c not in keep or d < bd[keep[c]]:
+            keep[c] = t
+    sel = sorted(keep.values())
+    return np.array([bq[t] for t in sel], np.int64), np.array([bc[t] for t in sel], np.int64)
+
+
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 10_000), n1=st.integers(1, 25), n_far=st.integers(0, 60),
+       direction=st.sampled_from(["any", "axis", "tiny", "none"]), ratio=st.sampled_from([0.6, 1.0]))
+def test_triangulation_search_decides_the_band_edge_and_ties_as_the_dense_reference(seed, n1, n_far, direction,
+                                                                                     ratio):
+    # keypoints placed at the band's edge (just inside, exactly on, just outside the distance
+    # threshold of their level) along each line, with descriptors from two prototypes (ties
+    # everywhere), lines in any or axis directions, nearly without or without a direction
+    from geoexplore.slam import _kernels
+
+    rng = np.random.default_rng(seed)
+    levels1 = rng.integers(0, 4, n1)
+    lines, uv, lv2 = [], [], []
+    for _ in range(n1):
+        if direction == "none":
+            ab = np.zeros(2)
+        else:
+            ang = rng.choice([0.0, np.pi / 2]) if direction == "axis" else rng.uniform(0, 2 * np.pi)
+            ab = np.array([np.cos(ang), np.sin(ang)]) * (1e-7 if direction == "tiny" else rng.uniform(0.1, 3))
+        p0 = rng.uniform(0, 640, 2)
+        lines.append([ab[0], ab[1], -(ab @ p0)])
+        if direction != "none":
+            nrm = ab / np.linalg.norm(ab)
+            for f in (0.0, 0.5, 0.999, 1.0, 1.001, -0.999, -1.0, -1.001):
+                lvl = int(rng.integers(0, 4))
+                w = np.sqrt(3.84 * 1.2 ** (2 * lvl))
+                uv.append(p0 + rng.uniform(-400, 400) * np.array([-nrm[1], nrm[0]]) + f * w * nrm)
+                lv2.append(lvl)
+    uv.extend(rng.uniform(-50, 700, (n_far, 2)))
+    lv2.extend(rng.integers(0, 4, n_far).tolist())
+    uv2, lv2 = np.array(uv, np.float64).reshape(-1, 2), np.array(lv2, np.int64)
+    if len(uv2) == 0:
+        return
+    thr2 = 3.84 * 1.2 ** (2 * lv2.astype(np.float64))
+    protos = rng.integers(0, 2**63, (2, 4), dtype=np.uint64)
+    words1 = protos[rng.integers(0, 2, n1)]
+    words2 = protos[rng.integers(0, 2, len(uv2))]
+    epi_ok = rng.random(len(uv2)) < 0.9
+    args = (np.array(lines, np.float64), uv2, thr2, levels1.astype(np.int64), lv2, epi_ok, words1, words2,
+            50.0, ratio)
+    got = _kernels.triangulation_search(*args)
+    ref = ref_triangulation_search_dense(*args)
     assert np.array_equal(got[0], ref[0]) and np.array_equal(got[1], ref[1])
 
 
