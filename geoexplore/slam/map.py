@@ -21,6 +21,14 @@ def twice_median(a: np.ndarray) -> np.ndarray:
     For integer ``a`` it stays in integers, so it orders and ties as the median does; for floats,
     halving it gives ``np.median``'s value bit for bit. One ``np.partition``: inside a SLAM run
     ``np.median``'s own overhead was ~0.1 ms per call, several times the partition's.
+
+    Parameters
+    ----------
+    a : (..., k) integer or float array, k >= 1
+
+    Returns
+    -------
+    (...,) array of ``a``'s dtype
     """
     k = a.shape[-1]
     h = k // 2
