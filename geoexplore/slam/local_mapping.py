@@ -212,18 +212,17 @@ class LocalMapper:
         return float(twice_median(z) / 2)
 
     # --- 4. fuse duplicates ------------------------------------------------------------------
-    def fuse(self, kf: Keyframe, neighbours: list | None = None) -> int:
-        """Project the keyframe's points into its neighbours and merge duplicates (``SearchInNeighbors``).
+    def fuse(self, kf: Keyframe, neighbours: list) -> int:
+        """Project the keyframe's points into ``neighbours`` and merge duplicates (``SearchInNeighbors``).
 
-        With ``neighbours`` given (the keyframe's best covisible ones, taken before the fusion) the
-        covisibility graph is left for the caller to update (:meth:`reconnect`); without, it is
-        updated here.
+        ``neighbours`` are the keyframe's best covisible ones, taken before the fusion. The
+        covisibility edges are left for the caller to recount (:meth:`reconnect`), before or after
+        the BA's submission (:meth:`run`).
         """
         m, K = self.map, self.K
         fused = 0
-        nbs = m.covisible(kf, self.cfg.triangulation_neighbours) if neighbours is None else neighbours
         pids = [p for p in kf.point_ids[kf.point_ids >= 0].tolist() if p in m.points]
-        for nb in nbs:
+        for nb in neighbours:
             if not pids:
                 break
             pts = m.points
@@ -272,8 +271,6 @@ class LocalMapper:
                     m.add_observation(mp, nb, cc)
                     self.touched.add(mp.id)
                 fused += 1
-        if neighbours is None:
-            self.reconnect(kf, nbs)
         return fused
 
     def reconnect(self, kf: Keyframe, neighbours: list) -> None:

@@ -268,7 +268,9 @@ def test_deferred_ba_sees_and_leaves_the_graph_of_orb_slams_order(step, window, 
     assert ref.create_points(new) > 0
     ref._flush_touched()
     graph_before_fuse = _graph(m_ref)
-    assert ref.fuse(new) > 0  # without neighbours given, fuse recounts the edges itself
+    nbs = m_ref.covisible(new, cfg.triangulation_neighbours)
+    assert ref.fuse(new, nbs) > 0
+    ref.reconnect(new, nbs)
     assert _graph(m_ref) != graph_before_fuse  # fusion changed the edges: the order can matter
     ref_problem = ref._ba_problem(new)[0]
     ref._flush_touched()
