@@ -40,6 +40,9 @@ def add_parser(sub):
                         "tracking on the other core; same result)")
     p.add_argument("--ba-lag", type=int, default=None, metavar="N",
                    help="apply each local BA N frames after its keyframe (default 3; 0: at once, tracking waits)")
+    p.add_argument("--global-ba-lag", type=int, default=None, metavar="N",
+                   help="apply a loop's global BA at least N frames after the loop, more for a big map "
+                        "(default 40; 0: at the loop, tracking waits)")
     p.add_argument("--evaluate", action="store_true",
                    help="ATE after Sim(3) against the sequence's ground truth (+ cloud accuracy with gt_cloud.ply)")
     p.add_argument("--skip-missing", action="store_true", help="drop listed images that are missing on disk")
@@ -49,6 +52,19 @@ def add_parser(sub):
     p.add_argument("--localize", action="store_true",
                    help="localisation only: track against the --load-map map, frozen (no new keyframes/points)")
     p.set_defaults(run=run)
+
+
+def _with_lag(config, field: str, frames, flag: str):
+    """``config`` with its lag ``field`` set from the CLI's ``flag`` (None: the default)."""
+    import dataclasses
+
+    from geoexplore.errors import SlamError
+
+    if frames is None:
+        return config
+    if frames < 0:
+        raise SlamError(f"{flag} must be >= 0, got {frames}")
+    return dataclasses.replace(config, **{field: frames})
 
 
 def _progress_bar(total_hint=None):
@@ -115,7 +131,7 @@ def run(args) -> int:
     from geoexplore.io.ply import write_ply
     from geoexplore.io.sequences import open_sequence
     from geoexplore.io.trajectory_files import write_tum
-    from geoexplore.slam.config import MappingConfig, OrbConfig, SlamConfig
+    from geoexplore.slam.config import LoopConfig, MappingConfig, OrbConfig, SlamConfig
     from geoexplore.slam.system import run_sequence
 
     log = logging.getLogger("geoexplore.cli.slam")
@@ -134,12 +150,9 @@ def run(args) -> int:
         log.warning("%s: skipped %d listed but missing images", args.sequence, len(seq.missing_images()))
     if args.localize and not args.load_map:
         raise SlamError("--localize needs --load-map FILE.npz (a map to localise against)")
-    mapping = MappingConfig()
-    if args.ba_lag is not None:
-        if args.ba_lag < 0:
-            raise SlamError(f"--ba-lag must be >= 0, got {args.ba_lag}")
-        mapping = dataclasses.replace(mapping, ba_lag_frames=args.ba_lag)
-    config = SlamConfig(orb=OrbConfig(n_features=args.features, method=args.extractor), mapping=mapping,
+    mapping = _with_lag(MappingConfig(), "ba_lag_frames", args.ba_lag, "--ba-lag")
+    loop = _with_lag(LoopConfig(), "global_ba_lag_frames", args.global_ba_lag, "--global-ba-lag")
+    config = SlamConfig(orb=OrbConfig(n_features=args.features, method=args.extractor), mapping=mapping, loop=loop,
                         seed=args.seed, local_ba=not args.no_local_ba, localization_only=args.localize,
                         ba_worker=not args.no_ba_worker)
     bar, progress = _progress_bar()

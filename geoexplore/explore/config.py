@@ -93,7 +93,9 @@ class ExploreConfig:
         Keep every k-th step's poses in memory for the trajectory files (bounded memory).
     drone, follower, frontier, viewpoint, policy_config, slam, alignment : frozen configs
         None = the layer's defaults (policy_config: deterministic RRT*, seeded from ``seed``; in slam
-        mode with ``path_margin`` 0.25 m instead of 0.1 m, for the thin structures a sparse map misses).
+        mode with ``path_margin`` 0.25 m instead of 0.1 m, for the thin structures a sparse map misses;
+        slam: :func:`~geoexplore.explore.perception.loop_slam_config`, the SLAM's defaults with the
+        global BA at the loop).
     """
 
     world: str = "room"

@@ -160,13 +160,9 @@ class Explorer:
             self.oracle = OraclePerception(self.camera, stride, cfg.oracle_scan_rate_hz, self.max_range, cfg.seed)
             self.slam = None
         else:
-            from geoexplore.explore.perception import SlamPerception
+            from geoexplore.explore.perception import SlamPerception, loop_slam_config
 
-            slam_cfg = cfg.slam
-            if slam_cfg is None:
-                from geoexplore.slam.config import SlamConfig
-
-                slam_cfg = SlamConfig(seed=cfg.seed)
+            slam_cfg = cfg.slam if cfg.slam is not None else loop_slam_config(cfg.seed)
             self.oracle = None
             self.slam = SlamPerception(self.camera, self.omega, slam_cfg, cfg.alignment, cfg.alignment_rate_hz,
                                        cfg.real_life, self.max_range)

@@ -29,6 +29,20 @@ log = logging.getLogger(__name__)
 T_CAM_BODY = invert(T_BODY_CAM)
 
 
+def loop_slam_config(seed: int = 0):
+    """The SLAM configuration of the exploration loop: the SLAM's defaults, with a loop's global BA at the loop.
+
+    The loop runs on a simulated clock that waits for every frame, so a GBA solved at the loop
+    stalls wall time only, and the next planning step already sees the adjusted map. Beside
+    tracking (the SLAM's default, for a live camera; measured with a 40-frame lag) the default
+    run was worse: its GBAs, of 170-310 keyframes, outlived the lag, and it ended with 565
+    keyframes and ATE 5.0 cm against 380 and 2.3 cm (docs/slam.md, Loop closing).
+    """
+    from geoexplore.slam.config import LoopConfig, SlamConfig
+
+    return SlamConfig(seed=seed, loop=LoopConfig(global_ba_lag_frames=0))
+
+
 @dataclass(frozen=True)
 class SlamFrameResult:
     """What the loop needs from one SLAM frame.
@@ -59,6 +73,7 @@ class SlamPerception:
     camera : PinholeCamera
     omega : Cuboid
     slam_config : SlamConfig or None
+        Default: :func:`loop_slam_config`.
     alignment_config : AlignmentConfig or None
     alignment_rate_hz : float
     real_life : bool
@@ -71,10 +86,9 @@ class SlamPerception:
     def __init__(self, camera, omega, slam_config=None, alignment_config=None, alignment_rate_hz: float = 10.0,
                  real_life: bool = False, max_range: float = 6.0, densify: bool = True):
         from geoexplore.mapping.alignment import AlignmentStage
-        from geoexplore.slam.config import SlamConfig
         from geoexplore.slam.system import Slam
 
-        self.slam = Slam(camera, slam_config or SlamConfig())
+        self.slam = Slam(camera, slam_config or loop_slam_config())
         self.camera = camera
         self.densify = bool(densify)
         self.align = AlignmentStage(alignment_config)

@@ -8,7 +8,7 @@ every new keyframe of the active map:
    in every retired map's database (ORB-SLAM's candidate filtering: common words,
    covisibility-accumulated score); for each of the best candidates, guided BoW matching
    between the two keyframes' map points, RANSAC Sim(3)
-   (:func:`~geoexplore.slam.sim3_solver.estimate_sim3`), then the candidate's
+   (:func:`~geoexplore.slam.sim3_solver.loop_sim3`, refined on the reprojections), then the candidate's
    neighbourhood points are projected into the keyframe with that Sim(3)
    (>= ``min_total_matches``), and the Sim(3) must also project enough of them into one of
    the keyframe's best covisible keyframes (ORB-SLAM3 verifies a merge in the keyframe's
@@ -46,7 +46,7 @@ from geoexplore.geometry import Sim3
 from geoexplore.slam import backend, global_ba
 from geoexplore.slam.bow import KeyframeDatabase, Vocabulary, match_by_bow
 from geoexplore.slam.map import Keyframe, Map
-from geoexplore.slam.sim3_solver import estimate_sim3
+from geoexplore.slam.sim3_solver import loop_sim3
 
 log = logging.getLogger(__name__)
 
@@ -331,9 +331,9 @@ def find_common_place(kf: Keyframe, active: Map, other: Map, database: KeyframeD
         P1 = X1 @ T1[:3, :3].T + T1[:3, 3]
         P2 = X2 @ T2[:3, :3].T + T2[:3, 3]
         f1, f2 = kf.features, cand.features
-        res = estimate_sim3(P1, P2, f1.uv_un[i1], f2.uv_un[i2], f1.levels[i1], f2.levels[i2], K,
-                            rng=cfg.seed + kf.id * 1000 + rank, min_inliers=cfg.min_sim3_inliers,
-                            scale_factor=f1.scale_factor)
+        res = loop_sim3(P1, P2, f1.uv_un[i1], f2.uv_un[i2], f1.levels[i1], f2.levels[i2], K,
+                        rng=cfg.seed + kf.id * 1000 + rank, min_inliers=cfg.min_sim3_inliers,
+                        scale_factor=f1.scale_factor)
         if not res:
             best_reason = f"candidate {cid}: Sim(3) {res.reason}"
             continue

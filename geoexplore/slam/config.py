@@ -4,6 +4,7 @@ Every stage takes its own small frozen dataclass; :class:`SlamConfig` bundles th
 Nothing here is mutable or module-global.
 """
 
+import math
 from dataclasses import dataclass, field
 
 
@@ -248,17 +249,19 @@ class LoopConfig:
         Run a global BA after the pose graph.
     global_ba_lag_frames : int
         Let tracking go on while the global BA runs, as ORB-SLAM's GBA thread does: the GBA
-        submitted at a loop is applied before the frame ``global_ba_lag_frames`` later is tracked
+        submitted at a loop is applied before the frame :meth:`global_ba_lag` later is tracked
         (or earlier, at the next loop, a merge, a save or the end), waiting for it if it is not
         done; keyframes and points made meanwhile move with their parent and reference keyframe
         (:mod:`geoexplore.slam.global_ba`). Fixed by frame count, not the clock, so a run stays
-        reproducible; ``SlamConfig.ba_worker`` solves it in a worker process of its own. 0 (the
-        default) runs it synchronously at the loop. 40 measured on the 507-frame room orbit: the
-        longest frame 1291 -> 386 ms, ATE 0.64 -> 0.72 cm. In the exploration loop (the CLI's
-        default run, 380 keyframes by its third loop) it made the result worse, so it is not the
-        default: each GBA took ~11 s in the worker, longer than 40 frames, so the tracker still
-        waited for it, the local BAs beside it slowed from 100 to 157 ms, and the run ended with
-        565 keyframes, 4 loops and ATE 5.0 cm against 380, 3 and 2.3 cm (docs/slam.md).
+        reproducible; ``SlamConfig.ba_worker`` solves it in a worker process of its own. This is
+        the lag's floor (40): on the 507-frame room orbit the longest frame went 1291 -> 386 ms,
+        ATE 0.64 -> 0.72 cm. 0 runs the GBA synchronously at the loop, which the exploration loop
+        does: on its simulated clock a stall costs wall time only, and a lagged GBA made its result
+        worse (docs/slam.md, Loop closing).
+    global_ba_lag_per_kobs : float
+        Frames of lag per 1000 observations in the GBA (1.5), so a big map's GBA is done when it
+        lands: it solves at 22-53 us per observation alone on this 2-core machine (loops of 39 k to
+        139 k observations) and about twice that beside tracking, and tracking runs at 25-35 FPS.
     seed : int
         Seeds the Sim(3) RANSAC (the system sets it from ``SlamConfig.seed``).
     """
@@ -272,8 +275,21 @@ class LoopConfig:
     pose_graph_iterations: int = 20
     global_ba: bool = True
     global_ba_iterations: int = 3
-    global_ba_lag_frames: int = 0
+    global_ba_lag_frames: int = 40
+    global_ba_lag_per_kobs: float = 1.5
     seed: int = 0
+
+    def __post_init__(self):
+        if self.global_ba_lag_frames < 0:
+            raise ValueError(f"global_ba_lag_frames must be >= 0, got {self.global_ba_lag_frames}")
+        if not self.global_ba_lag_per_kobs >= 0:
+            raise ValueError(f"global_ba_lag_per_kobs must be >= 0, got {self.global_ba_lag_per_kobs}")
+
+    def global_ba_lag(self, n_observations: int) -> int:
+        """Frames between a loop and its GBA's landing, for a GBA of ``n_observations``; 0: at the loop."""
+        if self.global_ba_lag_frames == 0:
+            return 0
+        return max(self.global_ba_lag_frames, math.ceil(self.global_ba_lag_per_kobs * n_observations / 1000))
 
 
 @dataclass(frozen=True)

@@ -9,7 +9,8 @@ For every new keyframe (after local mapping), :meth:`LoopCloser.process`:
    accepted only when its group is *consistent* with groups of
    ``consistency`` (3) consecutive keyframes (:class:`LoopDetector`).
 2. **Sim(3).** Guided BoW matching of map points between the current and the
-   candidate keyframe (>= 20 matches), RANSAC Sim(3) (:func:`~geoexplore.slam.sim3_solver.estimate_sim3`),
+   candidate keyframe (>= 20 matches), RANSAC Sim(3) refined on the reprojections
+   (:func:`~geoexplore.slam.sim3_solver.loop_sim3`),
    then the candidate's neighbourhood points are projected into the current keyframe
    with the Sim(3); the loop is accepted with >= 40 matched points.
 3. **Correction and fusion.** The current keyframe and its covisible neighbours get
@@ -19,11 +20,11 @@ For every new keyframe (after local mapping), :meth:`LoopCloser.process`:
 4. **Essential graph.** :func:`~geoexplore.slam.backend.pose_graph_sim3` over the
    spanning tree, covisibility edges with >= 100 shared points, previous loop edges
    and the new loop connections; every map point follows its reference keyframe.
-5. **Global BA** (:mod:`~geoexplore.slam.global_ba`), optional. With
-   ``LoopConfig.global_ba_lag_frames`` > 0 it is solved beside tracking (ORB-SLAM runs it in a
-   thread) and applied that many frames later by :meth:`LoopCloser.tick`, or earlier by
+5. **Global BA** (:mod:`~geoexplore.slam.global_ba`), optional. By default it is solved beside
+   tracking (ORB-SLAM runs it in a thread) and applied ``LoopConfig.global_ba_lag`` frames later
+   (at least 40, more for a bigger map) by :meth:`LoopCloser.tick`, or earlier by
    :meth:`LoopCloser.sync`; keyframes and points made meanwhile move with their spanning-tree
-   parent and reference keyframe. With 0 it runs at the loop.
+   parent and reference keyframe. With ``global_ba_lag_frames=0`` it runs at the loop.
 
 The map is the one of :mod:`geoexplore.slam.map`; the loop closer keeps its own
 state (database, consistency groups, loop edges) and changes the map only through
@@ -45,7 +46,7 @@ from geoexplore.slam import backend, global_ba
 from geoexplore.slam.ba_worker import BundleAdjustRunner
 from geoexplore.slam.bow import KeyframeDatabase, Vocabulary, match_by_bow
 from geoexplore.slam.config import LoopConfig
-from geoexplore.slam.sim3_solver import estimate_sim3
+from geoexplore.slam.sim3_solver import loop_sim3
 
 __all__ = ["LoopCloser", "LoopConfig", "LoopDetector", "LoopResult"]
 
@@ -123,6 +124,17 @@ class LoopDetector:
         return enough
 
 
+@dataclass
+class _PendingGBA:
+    """A global BA solving beside tracking: what :meth:`LoopCloser.tick` needs to land it."""
+
+    future: object
+    loop_kf: int
+    lag: int  # frames from the loop to its landing
+    observations: int
+    age: int = 0  # frames tracked since the loop
+
+
 def _update_geometry(m) -> None:
     """Normals and scale-invariance ranges of all points, vectorised when the map offers it."""
     if hasattr(m, "update_points_geometry"):
@@ -165,7 +177,7 @@ class LoopCloser:
         self.map = map_
         self.gba_runner = gba_runner if gba_runner is not None else BundleAdjustRunner(
             worker=False, pool="global", solver=global_ba.solve, inline_at_result=True)
-        self._pending_gba = None  # [future, frames since submission, loop keyframe id] of a deferred GBA
+        self._pending_gba: _PendingGBA | None = None
         self.gbas_landed = 0  # deferred GBAs applied so far (the system re-caches its keyframe poses after one)
         self.last_gba: dict = {}  # what the last applied GBA did (counts, ms)
         self.K = np.asarray(K, np.float64)
@@ -281,15 +293,17 @@ class LoopCloser:
             P1 = X1 @ T1[:3, :3].T + T1[:3, 3]
             P2 = X2 @ T2[:3, :3].T + T2[:3, 3]
             f1, f2 = kf.features, cand.features
-            res = estimate_sim3(P1, P2, f1.uv_un[i1], f2.uv_un[i2], f1.levels[i1], f2.levels[i2], K,
-                                rng=cfg.seed + kf.id * 1000 + rank, min_inliers=cfg.min_sim3_inliers,
-                                scale_factor=f1.scale_factor)
+            # RANSAC, then refined on the reprojections over all the BoW matches (ORB-SLAM's OptimizeSim3):
+            # the RANSAC refit weighs the points' depths, a monocular map's worst coordinate
+            res = loop_sim3(P1, P2, f1.uv_un[i1], f2.uv_un[i2], f1.levels[i1], f2.levels[i2], K,
+                            rng=cfg.seed + kf.id * 1000 + rank, min_inliers=cfg.min_sim3_inliers,
+                            scale_factor=f1.scale_factor)
             if not res:
                 continue
             S_cl = res.S12  # loop camera -> current camera
             S_cw = S_cl @ backend.sim3_from_T(T2)
             matches = self._match_loop_points(kf, cand, S_cw)
-            # the RANSAC inliers are matches too (ORB-SLAM keeps them in mvpCurrentMatchedPoints)
+            # the inliers are matches too (ORB-SLAM keeps them in mvpCurrentMatchedPoints)
             for a, b in zip(i1[res.inlier_mask].tolist(), pids2[i2[res.inlier_mask]].tolist()):
                 matches.setdefault(a, b)
             if len(matches) >= cfg.min_total_matches:
@@ -450,14 +464,19 @@ class LoopCloser:
 
         m, K = self.map, self.K
         cand = self._loop_group_points(loop_kf)
+        # the candidates' arrays are gathered once and refreshed where a fusion changes a point: gathering
+        # them again per keyframe cost ~70 ms of the loop's frame (orbit, 18 keyframes, ~2000 points)
+        arrays = list(m.point_arrays(cand))
+        row = {p: i for i, p in enumerate(cand)}
         fused = 0
         for g in group:
             if g.id not in m.keyframes:
                 continue
-            pts = [p for p in cand if p in m.points and g.id not in m.points[p].observations]
-            if not pts:
+            sel = [i for i, p in enumerate(cand) if p in m.points and g.id not in m.points[p].observations]
+            if not sel:
                 continue
-            xyz, desc, normal, dmax, dmin = m.point_arrays(pts)
+            pts = [cand[i] for i in sel]
+            xyz, desc, normal, dmax, dmin = (a[sel] for a in arrays)
             S = corrected[g.id]
             uv, z = _project_sim(S, xyz, K)
             center = S.inverse().t
@@ -471,6 +490,7 @@ class LoopCloser:
             lv = m.predict_levels(dist[vi], dmax[vi])
             q, c = search_by_projection(uv[vi], desc[vi], lv, f.uv_un, f.descriptors, f.levels,
                                         4.0 * f.scale_factor ** lv, max_dist=50, ratio=1.0)
+            changed = []
             for qq, cc in zip(q.tolist(), c.tolist()):
                 lp = pts[vi[qq]]
                 if lp not in m.points or g.id in m.points[lp].observations:
@@ -480,10 +500,18 @@ class LoopCloser:
                     if cur != lp:
                         m.replace_point(m.points[cur], m.points[lp])
                         fused += 1
+                        changed.append(lp)
                 else:
                     m.add_observation(m.points[lp], g, cc)
                     m.update_point(m.points[lp])
                     fused += 1
+                    changed.append(lp)
+            for lp in changed:  # update_point set its descriptor, normal and distances; its position stays
+                if lp not in m.points:  # fused into another since
+                    continue
+                mp, i = m.points[lp], row[lp]
+                arrays[1][i], arrays[2][i], arrays[3][i], arrays[4][i] = (mp.descriptor, mp.normal,
+                                                                          mp.max_distance, mp.min_distance)
         return fused
 
     # --- 5. global BA, now or beside tracking ------------------------------------------------------
@@ -499,13 +527,15 @@ class LoopCloser:
     def submit_global_ba(self, loop_kf_id: int) -> float:
         """Start the global BA of the loop at keyframe ``loop_kf_id`` beside tracking; returns ms spent here.
 
-        :meth:`tick` applies it ``global_ba_lag_frames`` frames later (:meth:`sync` sooner).
+        :meth:`tick` applies it ``config.global_ba_lag(observations)`` frames later (:meth:`sync` sooner).
         """
         t0 = time.perf_counter()
         self.sync()  # one GBA at a time (the next loop's sync already landed the previous one)
         problem = global_ba.build_problem(self.map, self.K, self.config.global_ba_iterations)
         if problem is not None:
-            self._pending_gba = [self.gba_runner.submit(problem), 0, int(loop_kf_id)]
+            n_obs = len(problem.observations)
+            self._pending_gba = _PendingGBA(self.gba_runner.submit(problem), int(loop_kf_id),
+                                            max(1, self.config.global_ba_lag(n_obs)), n_obs)
         return 1e3 * (time.perf_counter() - t0)
 
     @property
@@ -514,14 +544,14 @@ class LoopCloser:
         return self._pending_gba is not None
 
     def tick(self, local_ba_busy: bool = False) -> bool:
-        """One more frame is about to be tracked: apply the GBA once it is ``global_ba_lag_frames`` old.
+        """One more frame is about to be tracked: apply the GBA once it is its lag old (``LoopConfig.global_ba_lag``).
 
         Parameters
         ----------
         local_ba_busy : bool
             A local BA is in flight (``LocalMapper.busy``). The GBA then waits for the first frame
             without one (at most ``ba_lag_frames`` later, when that BA lands by itself) rather than
-            wait for that BA's solve here; after ``global_ba_lag_frames`` more frames it lands anyway.
+            wait for that BA's solve here; after its lag again it lands anyway.
 
         Returns
         -------
@@ -530,8 +560,8 @@ class LoopCloser:
         """
         if self._pending_gba is None:
             return False
-        self._pending_gba[1] += 1
-        age, lag = self._pending_gba[1], self.config.global_ba_lag_frames
+        self._pending_gba.age += 1
+        age, lag = self._pending_gba.age, self._pending_gba.lag
         if age >= lag and (not local_ba_busy or age >= 2 * lag):
             return self.sync()
         return False
@@ -546,17 +576,17 @@ class LoopCloser:
         if self._pending_gba is None:
             return False
         t0 = time.perf_counter()
-        fut, age, loop_kf = self._pending_gba
-        self._pending_gba = None
+        pending, self._pending_gba = self._pending_gba, None
         if self.settle_map is not None:
             self.settle_map()
         t1 = time.perf_counter()
-        sol = self.gba_runner.result(fut)
+        sol = self.gba_runner.result(pending.future)
         t2 = time.perf_counter()
         applied = self._apply_gba(sol, update_points=True)
         self.gbas_landed += int(applied)
-        self.last_gba.update(loop_kf=loop_kf, frames=age, settle_ms=1e3 * (t1 - t0), wait_ms=1e3 * (t2 - t1),
-                             apply_ms=1e3 * (time.perf_counter() - t2), solve_ms=sol.time_ms)
+        self.last_gba.update(loop_kf=pending.loop_kf, frames=pending.age, lag_frames=pending.lag,
+                             observations=pending.observations, settle_ms=1e3 * (t1 - t0),
+                             wait_ms=1e3 * (t2 - t1), apply_ms=1e3 * (time.perf_counter() - t2), solve_ms=sol.time_ms)
         return applied
 
     def _apply_gba(self, sol, update_points: bool) -> bool:

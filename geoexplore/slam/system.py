@@ -6,9 +6,10 @@ keyframe, local mapping runs before the next frame, and its bounded GTSAM local 
 another worker process (:mod:`geoexplore.slam.ba_worker`) and applied a fixed number of frames
 later. Python threads would only interleave under the GIL (pySLAM's local mapping falls behind
 tracking that way); applying by frame count, not by the clock, makes a seeded run reproducible
-bit for bit. A loop's global BA runs at the loop, or (``LoopConfig.global_ba_lag_frames`` > 0)
-the same way, in a worker of its own, landing that many frames after the loop. The SLAM world frame is the first
-keyframe's camera frame; the scale is fixed by the initial map's median depth 1.
+bit for bit. A loop's global BA runs the same way, in a worker of its own, landing a number of frames
+after the loop that grows with its size (``LoopConfig.global_ba_lag``; with ``global_ba_lag_frames=0``
+at the loop). The SLAM world frame is the first keyframe's camera frame; the scale is fixed by the initial
+map's median depth 1.
 """
 
 import logging

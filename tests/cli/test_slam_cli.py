@@ -120,17 +120,24 @@ def test_worker_processes_give_the_inline_result(room_seq, tmp_path, flag):
     stats = json.loads((outs[0] / "stats.json").read_text())
     assert stats["tracked"] > 30 and stats["keyframes"] >= 5
     assert stats["config"]["ba_worker"] is True and stats["config"]["mapping"]["ba_lag_frames"] == 3
+    assert stats["config"]["loop"]["global_ba_lag_frames"] == 40  # a loop's GBA beside tracking by default
     ba = json.loads((outs[1] / "stats.json").read_text())["local_ba"]
     assert stats["local_ba"]["count"] == ba["count"] > 0
     assert stats["local_ba"]["in_worker"] == stats["local_ba"]["count"]
     assert ba["in_worker"] == (0 if flag == "--no-ba-worker" else ba["count"])
 
 
-def test_ba_lag_must_not_be_negative(room_seq, tmp_path, capsys):
-    assert main(["slam", str(room_seq), "--out", str(tmp_path / "o"), "--ba-lag", "-1"]) != 0
+@pytest.mark.parametrize("flag", ["--ba-lag", "--global-ba-lag"])
+def test_lags_must_not_be_negative(room_seq, tmp_path, capsys, flag):
+    assert main(["slam", str(room_seq), "--out", str(tmp_path / "o"), flag, "-1"]) != 0
     err = capsys.readouterr().err.strip().splitlines()
-    assert err[-1].endswith("--ba-lag must be >= 0, got -1")
+    assert err[-1].endswith(f"{flag} must be >= 0, got -1")
     assert not (tmp_path / "o").exists()
+
+
+def test_global_ba_lag_flag_sets_the_loop_config(room_seq, tmp_path):
+    assert main(["slam", str(room_seq), "--out", str(tmp_path / "o"), "--max-frames", "4", "--global-ba-lag", "0"]) == 0
+    assert json.loads((tmp_path / "o" / "stats.json").read_text())["config"]["loop"]["global_ba_lag_frames"] == 0
 
 
 def test_prefetcher_order_and_unreadable_frames(small_seq, tmp_path):

@@ -91,8 +91,11 @@ def test_config_is_validated():
 
 
 def test_oracle_flies_by_the_drone_limits_and_slam_by_the_slam_safe_ones(room):
+    from dataclasses import replace
+
     from geoexplore.planning.follower import FollowerConfig
     from geoexplore.sim.drone import DroneConfig
+    from geoexplore.slam.config import SlamConfig
 
     drone = DroneConfig()
     ex = Explorer(ExploreConfig(world="room", mode="oracle", max_time_s=1.0), world=room)
@@ -107,6 +110,10 @@ def test_oracle_flies_by_the_drone_limits_and_slam_by_the_slam_safe_ones(room):
     slam = Explorer(ExploreConfig(world="room", mode="slam", max_time_s=1.0), world=room)
     assert slam.follower.config == FollowerConfig() and slam.follower.config.slam_safe
     assert slam.planner.config.travel_heading and slam.planner.config.yaw_rate_max == 1.0
+    # on the loop's simulated clock a loop's global BA runs at the loop (docs/slam.md, Loop closing)
+    slam_cfg = slam.slam.slam.config
+    assert slam_cfg.loop.global_ba_lag_frames == 0 and slam_cfg.seed == 0
+    assert slam_cfg == replace(SlamConfig(), loop=replace(SlamConfig().loop, global_ba_lag_frames=0))
 
 
 def test_slam_landmarks_seen_by_enough_keyframe_scans_become_planner_obstacles():

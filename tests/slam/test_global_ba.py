@@ -189,6 +189,39 @@ def test_a_due_global_ba_lands_after_twice_its_lag_even_beside_local_bas():
     assert [closer.tick(local_ba_busy=True) for _ in range(4)] == [False, False, False, True]
 
 
+@given(floor=st.integers(0, 200), per_kobs=st.floats(0.0, 20.0), n_obs=st.integers(0, 10**7))
+def test_the_global_ba_lag_grows_with_the_map_from_its_floor(floor, per_kobs, n_obs):
+    from geoexplore.slam.config import LoopConfig
+
+    cfg = LoopConfig(global_ba_lag_frames=floor, global_ba_lag_per_kobs=per_kobs)
+    lag = cfg.global_ba_lag(n_obs)
+    if floor == 0:  # the GBA at the loop, whatever its size
+        assert lag == 0
+    else:
+        assert lag >= floor and lag >= per_kobs * n_obs / 1000 and lag - 1 < max(floor, per_kobs * n_obs / 1000)
+        assert cfg.global_ba_lag(n_obs + 1000) >= lag
+
+
+def test_the_default_global_ba_is_beside_tracking_and_bad_lags_are_refused():
+    from geoexplore.slam.config import LoopConfig
+
+    assert LoopConfig().global_ba_lag(39_158) == 59  # the room orbit's loop: 1.5 frames per 1000 observations
+    assert LoopConfig().global_ba_lag(1_000) == 40
+    with pytest.raises(ValueError, match="global_ba_lag_frames"):
+        LoopConfig(global_ba_lag_frames=-1)
+    with pytest.raises(ValueError, match="global_ba_lag_per_kobs"):
+        LoopConfig(global_ba_lag_per_kobs=float("nan"))
+
+
+def test_a_big_global_ba_lands_later_than_the_floor():
+    m, scene, _ = _drifted_map(n_views=4, n_points=200)
+    n_obs = len(global_ba.build_problem(m, scene.camera.K, 3).observations)
+    closer = _closer(m, scene, global_ba_lag_frames=2, global_ba_lag_per_kobs=5000 / n_obs)  # 5 frames
+    closer.submit_global_ba(loop_kf_id=3)
+    assert [closer.tick() for _ in range(5)] == [False] * 4 + [True]
+    assert closer.last_gba["lag_frames"] == 5 and closer.last_gba["frames"] == 5
+
+
 def _grow(m, scene, obs, rng):
     """What tracking and local mapping do while a GBA runs: new keyframes and points, a local BA moving a
     member keyframe, a culled keyframe, an erased and a fused point. Returns the new keyframe and point ids."""

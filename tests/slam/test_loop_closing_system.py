@@ -113,15 +113,19 @@ def test_orbit_closes_its_loop_and_the_ate_drops():
 
 
 def test_global_ba_beside_tracking_is_reproducible_and_lag_0_runs_it_at_the_loop():
-    lag = 40  # the lag measured on this orbit (docs/slam.md, Loop closing); the default is 0
+    from geoexplore.slam.config import LoopConfig
+
     runs = [{}, {}, {}]
-    ate, closed, stats, length, _ = run_orbit(True, gba_lag=lag, reloc=False, keep=runs[0])
-    run_orbit(True, gba_lag=lag, reloc=False, keep=runs[1])
+    ate, closed, stats, length, _ = run_orbit(True, reloc=False, keep=runs[0])  # the default: beside tracking
+    run_orbit(True, reloc=False, keep=runs[1])
     ate_sync, closed_sync, _, _, _ = run_orbit(True, gba_lag=0, reloc=False, keep=runs[2])
-    print(f"ATE global BA {lag} frames late {ate:.4f} m, at the loop {ate_sync:.4f} m; {runs[0]['gba']}")
+    print(f"ATE global BA beside tracking {ate:.4f} m, at the loop {ate_sync:.4f} m; {runs[0]['gba']}")
     a, b, sync = runs
     assert len(closed) >= 1 and stats["global_ba"]["count"] == len(closed)
-    # the GBA landed by frame count (the end of the run comes later), and moved what was made meanwhile
+    # the GBA landed by frame count, at least 40 frames and 1.5 per 1000 observations late (the end of the
+    # run comes later), and moved what was made meanwhile
+    lag = a["gba"]["lag_frames"]
+    assert lag == LoopConfig().global_ba_lag(a["gba"]["observations"]) >= 40
     assert a["gba"]["ok"] and a["gba"]["frames"] >= lag and a["gba"]["propagated_keyframes"] > 0
     # the same seed, the same bits: where and how fast the GBA ran did not shape the run
     assert np.array_equal(a["trajectory"].timestamps, b["trajectory"].timestamps)

@@ -2,13 +2,13 @@
 
 import numpy as np
 import pytest
-from hypothesis import given, reject, settings
+from hypothesis import assume, given, reject, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
 from geoexplore.errors import GeoexploreError
 from geoexplore.geometry import Sim3, rotation_angle
-from geoexplore.slam.sim3_solver import estimate_sim3
+from geoexplore.slam.sim3_solver import estimate_sim3, optimize_sim3
 
 K = np.array([[400.0, 0.0, 320.0], [0.0, 400.0, 180.0], [0.0, 0.0, 1.0]])
 
@@ -106,3 +106,59 @@ def test_fixed_scale_gives_a_rigid_transform():
     res = estimate_sim3(P1, P2, uv1, uv2, lv, lv, K, rng=rng, fix_scale=True)
     assert res.ok and res.S12.s == 1.0
     check(res, S12)
+
+
+def _depth_noise(rng, P, frac):
+    """Move each point along its camera ray by a random fraction of its depth: a monocular map's error."""
+    return P * (1 + rng.normal(size=(len(P), 1)) * frac)
+
+
+def _errors(S, S12):
+    return (abs(S.s / S12.s - 1), np.degrees(rotation_angle(S.R @ S12.R.T)), np.linalg.norm(S.t - S12.t))
+
+
+def test_optimize_sim3_beats_the_3d_refit_where_depths_are_noisy():
+    """Keypoints are good to a pixel, depths to ~2 %: reprojections pin the transform, 3-D points do not."""
+    wins = 0
+    for seed in range(5):
+        rng = np.random.default_rng(seed)
+        S12 = Sim3(0.7, Rotation.from_rotvec([0.05, 0.3, -0.1]).as_matrix(), np.array([0.4, -0.1, 0.3]))
+        P1, P2, uv1, uv2, lv, out = scene(rng, S12, n=150, outlier_frac=0.2, noise_px=0.5)
+        P1n, P2n = _depth_noise(rng, P1, 0.02), _depth_noise(rng, P2, 0.02)
+        res = estimate_sim3(P1n, P2n, uv1, uv2, lv, lv, K, rng=rng)
+        assert res.ok
+        S, inl = optimize_sim3(res.S12, P1n, P2n, uv1, uv2, lv, lv, K)
+        before, after = _errors(res.S12, S12), _errors(S, S12)
+        assert after[1] < 0.15 and after[2] < 0.015  # degrees, and in camera 1's units (the scene is 3-7 deep)
+        assert inl[~out].mean() > 0.9 and not inl[out].any()
+        wins += after[1] < before[1] and after[2] < before[2]
+    assert wins == 5  # the RANSAC refit: 0.11-0.83 degrees, 1.2-7.6 cm; refined: 0.04-0.12, 0.1-1.1 cm
+
+
+@settings(max_examples=25, deadline=None)
+@given(s=st.floats(0.3, 3.0), rv=st.tuples(*[st.floats(-0.5, 0.5)] * 3), t=st.tuples(*[st.floats(-1, 1)] * 3),
+       d=st.tuples(*[st.floats(-0.03, 0.03)] * 7), seed=st.integers(0, 2**31 - 1))
+def test_optimize_sim3_converges_to_the_exact_similarity_from_a_nearby_start(s, rv, t, d, seed):
+    from geoexplore.slam.sim3_solver import _perturbed
+
+    # with the camera centres together (t = 0) a reprojection cannot tell the scale: the problem, not the solver
+    assume(np.linalg.norm(t) > 0.2)
+    rng = np.random.default_rng(seed)
+    S12 = Sim3(s, Rotation.from_rotvec(rv).as_matrix(), np.array(t))
+    P1, P2, uv1, uv2, lv, out = scene(rng, S12, n=60, outlier_frac=0.0, noise_px=0.0)
+    S, inl = optimize_sim3(_perturbed(S12, np.array(d)), P1, P2, uv1, uv2, lv, lv, K)
+    assert inl.all()
+    err = _errors(S, S12)
+    assert err[0] < 1e-6 and err[1] < 1e-4 and err[2] < 1e-6 * max(1.0, np.linalg.norm(t))
+
+
+def test_optimize_sim3_keeps_the_scale_where_a_revisit_leaves_no_baseline():
+    """Both cameras at one place: reprojections cannot see the scale, the points' ranges can."""
+    rng = np.random.default_rng(7)
+    S12 = Sim3(0.75, Rotation.from_rotvec([0.0, 0.05, 0.02]).as_matrix(), np.zeros(3))
+    P1, P2, uv1, uv2, lv, out = scene(rng, S12, n=300, outlier_frac=0.1, noise_px=0.5)
+    P1n, P2n = _depth_noise(rng, P1, 0.03), _depth_noise(rng, P2, 0.03)
+    res = estimate_sim3(P1n, P2n, uv1, uv2, lv, lv, K, rng=rng)
+    S, inl = optimize_sim3(res.S12, P1n, P2n, uv1, uv2, lv, lv, K)
+    assert abs(S.s / S12.s - 1) < 0.01 and np.degrees(rotation_angle(S.R @ S12.R.T)) < 0.1
+    assert inl[~out].mean() > 0.9
