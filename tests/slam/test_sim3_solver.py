@@ -162,3 +162,28 @@ def test_optimize_sim3_keeps_the_scale_where_a_revisit_leaves_no_baseline():
     S, inl = optimize_sim3(res.S12, P1n, P2n, uv1, uv2, lv, lv, K)
     assert abs(S.s / S12.s - 1) < 0.01 and np.degrees(rotation_angle(S.R @ S12.R.T)) < 0.1
     assert inl[~out].mean() > 0.9
+
+
+@settings(max_examples=30, deadline=None)
+@given(s=st.floats(0.3, 3.0), rv=st.tuples(*[st.floats(-1.0, 1.0)] * 3), t=st.tuples(*[st.floats(-1, 1)] * 3),
+       skew=st.floats(-3.0, 3.0), seed=st.integers(0, 2**31 - 1))
+def test_the_sim3_jacobian_is_the_residuals_derivative(s, rv, t, skew, seed):
+    """The analytic Jacobian of the optimisation against central differences of its residuals."""
+    from geoexplore.slam.sim3_solver import _perturbed, _sim3_jacobian, _sim3_residuals
+
+    rng = np.random.default_rng(seed)
+    S = Sim3(s, Rotation.from_rotvec(rv).as_matrix(), np.array(t))
+    K2 = K.copy()
+    K2[0, 1] = skew
+    P2 = rng.uniform([-1, -1, 2], [1, 1, 5], (15, 3))
+    P1 = S.apply(P2) + rng.normal(size=(15, 3)) * 0.05
+    assume((P1[:, 2] > 0.5).all() and (S.inverse().apply(P1)[:, 2] > 0.5).all())
+    args = (P1, P2, rng.uniform(0, 640, (15, 2)), rng.uniform(0, 360, (15, 2)), K2, K2,
+            rng.uniform(0.3, 1.0, 15), rng.uniform(0.3, 1.0, 15), 20.0)
+    J = _sim3_jacobian(S, *args)
+    h = 1e-6
+    for k in range(7):
+        d = np.zeros(7)
+        d[k] = h
+        numeric = (_sim3_residuals(_perturbed(S, d), *args)[0] - _sim3_residuals(_perturbed(S, -d), *args)[0]) / (2 * h)
+        np.testing.assert_allclose(J[:, :, k], numeric, rtol=1e-5, atol=1e-5 * max(1.0, np.abs(numeric).max()))
