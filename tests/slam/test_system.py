@@ -42,6 +42,7 @@ def run(imgs, stamps, config=None, hook=None):
         if hook is not None:
             im = hook(i, im)
         results.append(slam.track(im, t))
+    slam.sync()  # the final map: a local BA or a loop's global BA still in flight lands (as run_sequence does)
     return slam, results
 
 
