@@ -199,9 +199,9 @@ def _projection_jacobian(K, X) -> np.ndarray:
                      np.stack([zero, fy / z, -fy * y / z**2], 1)], 1)
 
 
-def _sim3_jacobian(S: Sim3, P1, P2, uv1, uv2, K1, K2, inv_sigma1, inv_sigma2, inv_range=None) -> np.ndarray:
-    """(n, 4 or 5, 7) d residuals / d (rotation vector, translation, log scale) of the left perturbation
-    ``exp(d) * S`` (:func:`_perturbed`), analytic, in :func:`_sim3_residuals`' order.
+def _sim3_jacobian(S: Sim3, P1, P2, uv1, uv2, K1, K2, inv_sigma1, inv_sigma2, inv_range) -> np.ndarray:
+    """(n, 5, 7) d residuals / d (rotation vector, translation, log scale) of the left perturbation
+    ``exp(d) * S`` (:func:`_perturbed`), analytic, in :func:`_sim3_residuals`' order (with the range edge).
 
     Image 1 sees X = S(P2): dX = -[X]x dw + dt + X ds. Image 2 sees Y = S^-1(P1), and to first order
     S'^-1(P1) = S^-1(P1 - w x P1 - dt - P1 ds), so dY = R^T ([P1]x dw - dt - P1 ds) / s. The range
@@ -215,27 +215,24 @@ def _sim3_jacobian(S: Sim3, P1, P2, uv1, uv2, K1, K2, inv_sigma1, inv_sigma2, in
     dP = np.concatenate([_cross_matrices(P1), -eye, -P1[:, :, None]], axis=2)
     Y = S.inverse().apply(P1)
     dY = np.einsum("ij,njk->nik", Rt_s, dP)
-    rows = [np.einsum("nij,njk->nik", _projection_jacobian(K1, X), dX) * inv_sigma1[:, None, None],
-            np.einsum("nij,njk->nik", _projection_jacobian(K2, Y), dY) * inv_sigma2[:, None, None]]
-    if inv_range is not None:
-        q = P1 - S.t
-        q2 = np.maximum((q * q).sum(1), 1e-24)[:, None, None]
-        t = np.broadcast_to(S.t, (n, 3))
-        dt = np.concatenate([-_cross_matrices(t), eye, t[:, :, None]], axis=2)
-        d_range = -np.einsum("ni,nik->nk", q, dt)[:, None, :] / q2
-        d_range[:, 0, 6] -= 1.0
-        rows.append(d_range * inv_range)
-    return np.concatenate(rows, axis=1)
+    q = P1 - S.t
+    q2 = np.maximum((q * q).sum(1), 1e-24)[:, None, None]
+    t = np.broadcast_to(S.t, (n, 3))
+    dt = np.concatenate([-_cross_matrices(t), eye, t[:, :, None]], axis=2)
+    d_range = -np.einsum("ni,nik->nk", q, dt)[:, None, :] / q2
+    d_range[:, 0, 6] -= 1.0
+    return np.concatenate([np.einsum("nij,njk->nik", _projection_jacobian(K1, X), dX) * inv_sigma1[:, None, None],
+                           np.einsum("nij,njk->nik", _projection_jacobian(K2, Y), dY) * inv_sigma2[:, None, None],
+                           d_range * inv_range], axis=1)
 
 
 def _edge_errors(r) -> np.ndarray:
-    """(n, k) whitened error norms of each match's edges: image 1, image 2 (and the range), from (n, 4 or 5)."""
-    e = [(r[:, :2] ** 2).sum(1), (r[:, 2:4] ** 2).sum(1)] + [r[:, 4] ** 2] * (r.shape[1] > 4)
-    return np.sqrt(np.stack(e, axis=1))
+    """(n, 3) whitened error norms of each match's edges: image 1, image 2 and the range, from (n, 5)."""
+    return np.sqrt(np.stack([(r[:, :2] ** 2).sum(1), (r[:, 2:4] ** 2).sum(1), r[:, 4] ** 2], axis=1))
 
 
 def _huber_cost(e, front, delta) -> float:
-    """Sum of Huber's rho over the edges of the matches in front of both cameras (e: (n, 2) error norms)."""
+    """Sum of Huber's rho over the edges of the matches in front of both cameras (e: (n, 3) error norms)."""
     e = e[front]
     return float(np.where(e <= delta, e**2, 2 * delta * e - delta**2).sum())
 
@@ -312,7 +309,7 @@ def optimize_sim3(S12: Sim3, P1, P2, uv1, uv2, levels1, levels2, K1, K2=None, sc
             w = np.where(front[:, None], np.where(e <= delta, 1.0, delta / np.maximum(e, 1e-12)), 0.0)  # IRLS
             cost = _huber_cost(e, front, delta)
             J = _sim3_jacobian(S, *args).reshape(-1, 7)
-            W = np.repeat(w, [2, 2, 1][: w.shape[1]], axis=1).ravel()  # edge weights in the residuals' order
+            W = np.repeat(w, [2, 2, 1], axis=1).ravel()  # (n, 3) edge weights in the (n, 5) residuals' order
             H = J.T @ (J * W[:, None])
             g = J.T @ (W * r.ravel())
             # Levenberg's damping lambda * I from 1e-5 of the largest diagonal entry (g2o's, so ORB-SLAM's):
