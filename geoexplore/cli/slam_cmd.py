@@ -41,8 +41,8 @@ def add_parser(sub):
     p.add_argument("--ba-lag", type=int, default=None, metavar="N",
                    help="apply each local BA N frames after its keyframe (default 3; 0: at once, tracking waits)")
     p.add_argument("--global-ba-lag", type=int, default=None, metavar="N",
-                   help="apply a loop's global BA at least N frames after the loop, more for a big map "
-                        "(default 40; 0: at the loop, tracking waits)")
+                   help="apply a loop's (or map merge's) global BA at least N frames after it, more for a big "
+                        "map (default 40; 0: at once, tracking waits)")
     p.add_argument("--evaluate", action="store_true",
                    help="ATE after Sim(3) against the sequence's ground truth (+ cloud accuracy with gt_cloud.ply)")
     p.add_argument("--skip-missing", action="store_true", help="drop listed images that are missing on disk")

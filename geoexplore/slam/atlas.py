@@ -79,7 +79,8 @@ class AtlasConfig:
     pose_graph_iterations : int
         LM iterations of the essential graph (20).
     global_ba : bool
-        Run a global BA after the essential graph.
+        Run a global BA after the essential graph (``Atlas.merge(..., global_ba=False)`` leaves it to the
+        caller, which the SLAM system does when its loops' GBAs run beside tracking).
     global_ba_iterations : int
     seed : int
         Seeds the Sim(3) RANSAC.
@@ -162,9 +163,14 @@ class MergeResult:
     seam_edges : tuple[tuple[int, int], ...]
         New covisibility edges between the two sides (merged-map ids).
     kf_corrections : dict[int, Sim3]
-        ``S_cw`` correction of each merged keyframe by the welding BA and the essential graph: its pose after
-        the merge is ``T_from_sim3(S_after)`` where ``S_after = kf_corrections[k] @ S_before`` (identity for
-        keyframes that did not move).
+        ``S_cw`` correction of each merged keyframe by the welding BA, the essential graph and the global BA
+        when it ran: its pose after the merge is ``T_from_sim3(S_after)`` where
+        ``S_after = kf_corrections[k] @ S_before`` (identity for keyframes that did not move).
+    gauge_kf : int
+        The target's oldest keyframe, which the merge keeps fixed (the global BA's gauge, see
+        :func:`global_ba_problem`); -1 on failure.
+    global_ba_done : bool
+        The merge ran its global BA (False when it was left to the caller or disabled).
     timings_ms : dict
         transfer, fuse, welding_ba, pose_graph, global_ba.
     """
@@ -179,6 +185,8 @@ class MergeResult:
     n_fused: int = 0
     seam_edges: tuple = ()
     kf_corrections: dict = field(default_factory=dict)
+    gauge_kf: int = -1
+    global_ba_done: bool = False
     timings_ms: dict = field(default_factory=dict)
 
     def __bool__(self) -> bool:
@@ -436,7 +444,8 @@ def _observations(m: Map, kf_ids, point_ids=None):
 
 
 def merge_maps(target: Map, source: Map, S_target_source: Sim3, seam_target_kf: int, seam_source_kf: int,
-               matches: dict, K, config: AtlasConfig | None = None, source_is_active: bool = False) -> MergeResult:
+               matches: dict, K, config: AtlasConfig | None = None, source_is_active: bool = False,
+               global_ba: bool | None = None) -> MergeResult:
     """Move ``source`` into ``target`` with ``S_target_source``, fuse the seam and optimise (steps 2-4).
 
     Parameters
@@ -453,6 +462,9 @@ def merge_maps(target: Map, source: Map, S_target_source: Sim3, seam_target_kf: 
     config : AtlasConfig
     source_is_active : bool
         Stored in the result for the caller's bookkeeping.
+    global_ba : bool, optional
+        Run the final global BA here (default ``config.global_ba``); False leaves it to the caller
+        (:func:`global_ba_problem` gives the same problem).
 
     Returns
     -------
@@ -574,7 +586,8 @@ def merge_maps(target: Map, source: Map, S_target_source: Sim3, seam_target_kf: 
         log.warning("merge: essential graph failed (%s); keeping the welding BA only", pg.reason)
     t4 = time.perf_counter()
     timings["pose_graph"] = 1e3 * (t4 - t3)
-    if cfg.global_ba and len(target.keyframes) > 2:
+    run_gba = (cfg.global_ba if global_ba is None else bool(global_ba)) and len(target.keyframes) > 2
+    if run_gba:
         timings["global_ba"] = _global_ba(target, K, cfg, fixed_id=min(target_ids))
     target.update_points_geometry(list(target.points))
     for kid, kf in target.keyframes.items():
@@ -590,13 +603,24 @@ def merge_maps(target: Map, source: Map, S_target_source: Sim3, seam_target_kf: 
         if sp >= 0 and tp in target.points:
             final_pt[sp] = tp
     return MergeResult(True, "ok", target, source_is_active, S_target_source, kf_ids, final_pt, n_fused,
-                       tuple(sorted(seam)), corrections, timings)
+                       tuple(sorted(seam)), corrections, min(target_ids), run_gba, timings)
+
+
+def global_ba_problem(m: Map, K, config: AtlasConfig | None, gauge_kf: int):
+    """The merged map's global BA problem (:class:`global_ba.GlobalBAProblem`), or None when nothing is observed.
+
+    The loop closer's problem with the keyframes in id order and ``gauge_kf`` (``MergeResult.gauge_kf``)
+    fixed. :func:`merge_maps` solves it at once; the SLAM system hands it to its loop closer to solve
+    beside tracking (``LoopCloser.submit_global_ba``).
+    """
+    cfg = config if config is not None else AtlasConfig()
+    return global_ba.build_problem(m, K, cfg.global_ba_iterations, kf_order=sorted(m.keyframes), fixed_id=gauge_kf)
 
 
 def _global_ba(m: Map, K, cfg: AtlasConfig, fixed_id: int) -> float:
-    """The merged map's global BA, at once (the loop closer's problem and write-back, keyframes in id order)."""
+    """The merged map's global BA, at once (the loop closer's write-back)."""
     t0 = time.perf_counter()
-    problem = global_ba.build_problem(m, K, cfg.global_ba_iterations, kf_order=sorted(m.keyframes), fixed_id=fixed_id)
+    problem = global_ba_problem(m, K, cfg, fixed_id)
     if problem is None:
         return 0.0
     sol = global_ba.solve(problem)
@@ -672,13 +696,14 @@ class Atlas:
             reasons.append(f"map {i}: {c.reason}")
         return MergeCandidate(False, "; ".join(reasons), kf_id=kf.id)
 
-    def merge(self, active: Map, candidate: MergeCandidate) -> MergeResult:
+    def merge(self, active: Map, candidate: MergeCandidate, global_ba: bool | None = None) -> MergeResult:
         """Merge ``active`` and the candidate's retired map; the smaller one moves into the larger's frame.
 
         The retired map leaves the atlas; the merged map (``result.map``) is the new active map. When
         the active map was the smaller one (``result.source_is_active``), its keyframes and points have
         new ids (``result.kf_ids``, ``result.point_ids``) and ``result.S_target_source`` maps its world
         into the merged one; otherwise the retired map's ids changed and the active map kept its own.
+        ``global_ba=False`` skips the final global BA (default: ``config.global_ba``; see :func:`merge_maps`).
         """
         if not candidate:
             return MergeResult(False, f"no merge candidate: {candidate.reason}")
@@ -703,10 +728,10 @@ class Atlas:
                 if i_o is not None and pa >= 0 and pa in active.points:
                     m_rev.setdefault(int(i_o), pa)
             res = merge_maps(active, other, S_ao, kf_a.id, kf_o.id, m_rev, self.K, self.config,
-                             source_is_active=False)
+                             source_is_active=False, global_ba=global_ba)
         else:
             res = merge_maps(other, active, S_ao.inverse(), candidate.match_kf_id, candidate.kf_id,
-                             candidate.matches, self.K, self.config, source_is_active=True)
+                             candidate.matches, self.K, self.config, source_is_active=True, global_ba=global_ba)
         if res:
             self.remove(candidate.map_index)
             self.merges += 1

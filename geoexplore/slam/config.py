@@ -249,13 +249,13 @@ class LoopConfig:
         Run a global BA after the pose graph.
     global_ba_lag_frames : int
         Let tracking go on while the global BA runs, as ORB-SLAM's GBA thread does: the GBA
-        submitted at a loop is applied before the frame :meth:`global_ba_lag` later is tracked
+        submitted at a loop (or at a map merge) is applied before the frame :meth:`global_ba_lag` later is tracked
         (or earlier, at the next loop, a merge, a save or the end), waiting for it if it is not
         done; keyframes and points made meanwhile move with their parent and reference keyframe
         (:mod:`geoexplore.slam.global_ba`). Fixed by frame count, not the clock, so a run stays
         reproducible; ``SlamConfig.ba_worker`` solves it in a worker process of its own. This is
         the lag's floor (40): on the 507-frame room orbit the longest frame went 1291 -> 386 ms,
-        ATE 0.64 -> 0.72 cm. 0 runs the GBA synchronously at the loop, which the exploration loop
+        ATE 0.64 -> 0.72 cm. 0 runs the GBA synchronously at the loop (and in the merge), which the exploration loop
         does: on its simulated clock a stall costs wall time only, and a lagged GBA made its result
         worse (docs/slam.md, Loop closing).
     global_ba_lag_per_kobs : float

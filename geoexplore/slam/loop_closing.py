@@ -40,6 +40,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from geoexplore.errors import SlamError
 from geoexplore.geometry import Sim3
 from geoexplore.geometry.transforms import invert
 from geoexplore.slam import backend, global_ba
@@ -129,7 +130,7 @@ class _PendingGBA:
     """A global BA solving beside tracking: what :meth:`LoopCloser.tick` needs to land it."""
 
     future: object
-    loop_kf: int
+    loop_kf: int  # the keyframe that closed the loop (or merged the maps)
     lag: int  # frames from the loop to its landing
     observations: int
     age: int = 0  # frames tracked since the loop
@@ -524,14 +525,23 @@ class LoopCloser:
         self._apply_gba(global_ba.solve(problem), update_points)
         return 1e3 * (time.perf_counter() - t0)
 
-    def submit_global_ba(self, loop_kf_id: int) -> float:
+    def submit_global_ba(self, loop_kf_id: int, problem=None) -> float:
         """Start the global BA of the loop at keyframe ``loop_kf_id`` beside tracking; returns ms spent here.
 
         :meth:`tick` applies it ``config.global_ba_lag(observations)`` frames later (:meth:`sync` sooner).
+
+        Parameters
+        ----------
+        problem : global_ba.GlobalBAProblem, optional
+            Built by the caller (a map merge's, :func:`geoexplore.slam.atlas.global_ba_problem`); default:
+            this map's, as at a loop. It must be built from the map as it is now.
         """
         t0 = time.perf_counter()
+        if problem is not None and self._pending_gba is not None:
+            raise SlamError("submit_global_ba: a global BA is in flight; sync() before building the next problem")
         self.sync()  # one GBA at a time (the next loop's sync already landed the previous one)
-        problem = global_ba.build_problem(self.map, self.K, self.config.global_ba_iterations)
+        if problem is None:
+            problem = global_ba.build_problem(self.map, self.K, self.config.global_ba_iterations)
         if problem is not None:
             n_obs = len(problem.observations)
             self._pending_gba = _PendingGBA(self.gba_runner.submit(problem), int(loop_kf_id),

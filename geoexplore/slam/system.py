@@ -303,7 +303,7 @@ class Slam:
         """Merge the active map with a retired one that sees the same place as keyframe ``kf``."""
         if self.atlas is None or len(self.atlas) == 0 or kf.id not in self.map.keyframes:
             return False
-        from geoexplore.slam.atlas import spanning_parents, transform_pose, transform_records
+        from geoexplore.slam.atlas import global_ba_problem, spanning_parents, transform_pose, transform_records
         from geoexplore.slam.map_io import database_for_map
 
         with timer("loop_closing"):
@@ -313,7 +313,10 @@ class Slam:
             self.sync()
             other = self.atlas.maps[cand.map_index]
             other_id = next(i for i, m in enumerate(self.maps) if m is other)
-            res = self.atlas.merge(self.map, cand)
+            lc_cfg = self.config.loop
+            # like a loop's, the merge's global BA runs beside tracking when the loops' do
+            defer = self.loop_closer is not None and lc_cfg.global_ba and lc_cfg.global_ba_lag_frames > 0
+            res = self.atlas.merge(self.map, cand, global_ba=False if defer else None)
             if not res:
                 log.info("keyframe %d: merge with map %d failed: %s", kf.id, other_id, res.reason)
                 return False
@@ -343,6 +346,10 @@ class Slam:
             for k in self.map.keyframes:
                 self._kf_parent.setdefault(k, k)
             self._velocity = None
+            if defer and self.atlas.config.global_ba and len(self.map.keyframes) > 2:
+                problem = global_ba_problem(self.map, self.K, self.atlas.config, res.gauge_kf)
+                kf_id = res.kf_ids.get(kf.id, kf.id) if res.source_is_active else kf.id
+                self.loop_closer.submit_global_ba(kf_id, problem)
             self._cache_keyframes()
         self.merges += 1
         log.info("keyframe %d: merged map %d into map %d (scale %.3f, %d fused)", kf.id, src, tgt,

@@ -14,7 +14,10 @@ from scipy.spatial.transform import Rotation
 
 from geoexplore.errors import SlamError
 from geoexplore.geometry import Sim3
-from geoexplore.slam.atlas import Atlas, AtlasConfig, MergeResult, transform_pose, transform_records
+from geoexplore.slam import global_ba
+from geoexplore.slam.atlas import Atlas, AtlasConfig, MergeResult, global_ba_problem, transform_pose, transform_records
+from geoexplore.slam.config import LoopConfig
+from geoexplore.slam.loop_closing import LoopCloser
 from geoexplore.slam.map import Map
 from geoexplore.slam.synthetic import make_scene, observe
 
@@ -140,6 +143,42 @@ def test_merge_fused_points_are_exact_duplicates(scene, vocabulary):
                          axis=1)
     assert np.median(err) < 0.03
     assert "global_ba" in res.timings_ms and "pose_graph" in res.timings_ms
+
+
+def test_merge_global_ba_left_to_the_caller_gives_the_same_map(scene, vocabulary):
+    """``merge(..., global_ba=False)``, then :func:`global_ba_problem` solved apart: the inline merge, bit for bit."""
+    merged = []
+    for inline in (True, False):
+        a, b, *_, atlas, cand = _merge(scene, vocabulary, range(0, 8), range(6, 12), global_ba=True)
+        res = atlas.merge(b, cand, global_ba=None if inline else False)
+        assert res and res.global_ba_done == inline and res.gauge_kf == min(a.keyframes)
+        assert ("global_ba" in res.timings_ms) == inline
+        if not inline:
+            problem = global_ba_problem(res.map, scene.camera.K, atlas.config, res.gauge_kf)
+            assert problem.fixed_ids == (res.gauge_kf,)
+            sol = global_ba.solve(problem)
+            assert sol.ok
+            global_ba.apply_solution(res.map, sol, parent_of=lambda k: None)
+        merged.append(res.map)
+    m_inline, m_later = merged
+    assert list(m_inline.keyframes) == list(m_later.keyframes)
+    for k in m_inline.keyframes:
+        np.testing.assert_array_equal(m_inline.keyframes[k].T_cam_world, m_later.keyframes[k].T_cam_world)
+    assert list(m_inline.points) == list(m_later.points)
+    np.testing.assert_array_equal(np.array([p.xyz for p in m_inline.points.values()]),
+                                  np.array([p.xyz for p in m_later.points.values()]))
+
+
+def test_a_built_problem_is_refused_while_a_global_ba_is_in_flight(scene, vocabulary):
+    a, *_ = build_map(scene, range(0, 6), Sim3.identity(), seed=1)
+    lc = LoopCloser(a, scene.camera.K, LoopConfig(global_ba_lag_frames=40), vocabulary=vocabulary)
+    lc.submit_global_ba(max(a.keyframes))
+    assert lc.busy
+    with pytest.raises(SlamError, match="in flight"):
+        lc.submit_global_ba(max(a.keyframes), global_ba_problem(a, scene.camera.K, None, min(a.keyframes)))
+    assert lc.sync() and not lc.busy
+    lc.submit_global_ba(max(a.keyframes), global_ba_problem(a, scene.camera.K, None, min(a.keyframes)))
+    assert lc.busy and lc.sync()
 
 
 def test_no_merge_between_different_places(scene, vocabulary):
