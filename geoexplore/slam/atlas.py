@@ -169,8 +169,9 @@ class MergeResult:
     gauge_kf : int
         The target's oldest keyframe, which the merge keeps fixed (the global BA's gauge, see
         :func:`global_ba_problem`); -1 on failure.
-    global_ba_done : bool
-        The merge ran its global BA (False when it was left to the caller or disabled).
+    global_ba_due : bool
+        The merge wants its global BA but left it to the caller (``global_ba=False``): solve
+        :func:`global_ba_problem` with ``gauge_kf``. False when it ran here or is disabled.
     timings_ms : dict
         transfer, fuse, welding_ba, pose_graph, global_ba.
     """
@@ -186,7 +187,7 @@ class MergeResult:
     seam_edges: tuple = ()
     kf_corrections: dict = field(default_factory=dict)
     gauge_kf: int = -1
-    global_ba_done: bool = False
+    global_ba_due: bool = False
     timings_ms: dict = field(default_factory=dict)
 
     def __bool__(self) -> bool:
@@ -586,7 +587,9 @@ def merge_maps(target: Map, source: Map, S_target_source: Sim3, seam_target_kf: 
         log.warning("merge: essential graph failed (%s); keeping the welding BA only", pg.reason)
     t4 = time.perf_counter()
     timings["pose_graph"] = 1e3 * (t4 - t3)
-    run_gba = (cfg.global_ba if global_ba is None else bool(global_ba)) and len(target.keyframes) > 2
+    wanted = len(target.keyframes) > 2
+    run_gba = wanted and (cfg.global_ba if global_ba is None else bool(global_ba))
+    due = wanted and cfg.global_ba and global_ba is False
     if run_gba:
         timings["global_ba"] = _global_ba(target, K, cfg, fixed_id=min(target_ids))
     target.update_points_geometry(list(target.points))
@@ -603,7 +606,7 @@ def merge_maps(target: Map, source: Map, S_target_source: Sim3, seam_target_kf: 
         if sp >= 0 and tp in target.points:
             final_pt[sp] = tp
     return MergeResult(True, "ok", target, source_is_active, S_target_source, kf_ids, final_pt, n_fused,
-                       tuple(sorted(seam)), corrections, min(target_ids), run_gba, timings)
+                       tuple(sorted(seam)), corrections, min(target_ids), due, timings)
 
 
 def global_ba_problem(m: Map, K, config: AtlasConfig | None, gauge_kf: int):

@@ -285,6 +285,11 @@ class LoopConfig:
         if not self.global_ba_lag_per_kobs >= 0:
             raise ValueError(f"global_ba_lag_per_kobs must be >= 0, got {self.global_ba_lag_per_kobs}")
 
+    @property
+    def global_ba_beside_tracking(self) -> bool:
+        """A loop's (and a map merge's) global BA is solved beside tracking and lands later."""
+        return self.global_ba and self.global_ba_lag_frames > 0
+
     def global_ba_lag(self, n_observations: int) -> int:
         """Frames between a loop and its GBA's landing, for a GBA of ``n_observations``; 0: at the loop."""
         if self.global_ba_lag_frames == 0:

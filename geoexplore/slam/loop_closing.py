@@ -450,7 +450,7 @@ class LoopCloser:
                         pg.reason)
         t2 = time.perf_counter()
         out = {"correction": 1e3 * (t1 - t0), "pose_graph": 1e3 * (t2 - t1)}
-        if cfg.global_ba and cfg.global_ba_lag_frames > 0:
+        if cfg.global_ba_beside_tracking:
             out["global_ba"] = self.submit_global_ba(kf.id)
         elif cfg.global_ba:
             out["global_ba"] = self.global_bundle_adjust(update_points=False)

@@ -143,7 +143,7 @@ class Slam:
         self._ba_runner.start()  # boots while the map initialises
         # the global BA of a loop gets a worker of its own: queued in front of the local BAs, its second of
         # work would hold them, and so tracking, back (docs/slam.md, Loop closing)
-        gba_deferred = config.loop_closing and config.loop.global_ba and config.loop.global_ba_lag_frames > 0
+        gba_deferred = config.loop_closing and config.loop.global_ba_beside_tracking
         self._gba_runner = BundleAdjustRunner(worker=config.ba_worker and gba_deferred and not config.localization_only,
                                               pool="global", solver=global_ba.solve, inline_at_result=True)
         self._gba_runner.start()
@@ -313,9 +313,8 @@ class Slam:
             self.sync()
             other = self.atlas.maps[cand.map_index]
             other_id = next(i for i, m in enumerate(self.maps) if m is other)
-            lc_cfg = self.config.loop
             # like a loop's, the merge's global BA runs beside tracking when the loops' do
-            defer = self.loop_closer is not None and lc_cfg.global_ba and lc_cfg.global_ba_lag_frames > 0
+            defer = self.loop_closer is not None and self.loop_closer.config.global_ba_beside_tracking
             res = self.atlas.merge(self.map, cand, global_ba=False if defer else None)
             if not res:
                 log.info("keyframe %d: merge with map %d failed: %s", kf.id, other_id, res.reason)
@@ -346,10 +345,11 @@ class Slam:
             for k in self.map.keyframes:
                 self._kf_parent.setdefault(k, k)
             self._velocity = None
-            if defer and self.atlas.config.global_ba and len(self.map.keyframes) > 2:
+            if res.global_ba_due:
                 problem = global_ba_problem(self.map, self.K, self.atlas.config, res.gauge_kf)
-                kf_id = res.kf_ids.get(kf.id, kf.id) if res.source_is_active else kf.id
-                self.loop_closer.submit_global_ba(kf_id, problem)
+                if problem is not None:  # (None would make the loop closer build its own)
+                    kf_id = res.kf_ids.get(kf.id, kf.id) if res.source_is_active else kf.id
+                    self.loop_closer.submit_global_ba(kf_id, problem)
             self._cache_keyframes()
         self.merges += 1
         log.info("keyframe %d: merged map %d into map %d (scale %.3f, %d fused)", kf.id, src, tgt,

@@ -151,7 +151,7 @@ def test_merge_global_ba_left_to_the_caller_gives_the_same_map(scene, vocabulary
     for inline in (True, False):
         a, b, *_, atlas, cand = _merge(scene, vocabulary, range(0, 8), range(6, 12), global_ba=True)
         res = atlas.merge(b, cand, global_ba=None if inline else False)
-        assert res and res.global_ba_done == inline and res.gauge_kf == min(a.keyframes)
+        assert res and res.global_ba_due == (not inline) and res.gauge_kf == min(a.keyframes)
         assert ("global_ba" in res.timings_ms) == inline
         if not inline:
             problem = global_ba_problem(res.map, scene.camera.K, atlas.config, res.gauge_kf)
