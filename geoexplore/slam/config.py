@@ -53,6 +53,14 @@ class InitConfig:
         The 50th-largest parallax of the triangulated points must exceed this. ORB-SLAM uses 1 degree;
         2 is the default here: on the room orbit at half resolution a 1.1-degree start gave 29 cm ATE
         over 120 frames, a 2.8-degree start 2.2 cm (docs/slam.md).
+    max_parallax_deg : float
+        :class:`~geoexplore.slam.system.Slam` refuses a start with more parallax than this (10).
+        Frames at camera rate pass ``min_parallax_deg`` long before a real scene gives this much, so
+        such a jump means the matches are aliases of a repeated texture, each one period off
+        (testworld's tiled sky box while the drone turns). Every such start on the easy sequences
+        had its translation more than 90 degrees off (docs/benchmarks/slam.md, session 17).
+        :func:`~geoexplore.slam.initializer.reconstruct_two_view` itself has no upper bound: two
+        views far apart may have any parallax.
     min_triangulated : int
         At least this many good points (50).
     min_matches : int
@@ -72,6 +80,7 @@ class InitConfig:
     sigma: float = 1.0
     rh_threshold: float = 0.40
     min_parallax_deg: float = 2.0
+    max_parallax_deg: float = 10.0
     min_triangulated: int = 50
     min_matches: int = 100
     min_median_flow_px: float = 2.0

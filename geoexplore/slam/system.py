@@ -24,7 +24,7 @@ from geoexplore.geometry.transforms import invert
 from geoexplore.slam import backend, global_ba, pose_kernels
 from geoexplore.slam.ba_worker import BundleAdjustRunner
 from geoexplore.slam.config import SlamConfig
-from geoexplore.slam.initializer import reconstruct_two_view
+from geoexplore.slam.initializer import TwoViewResult, reconstruct_two_view
 from geoexplore.slam.local_mapping import LocalMapper
 from geoexplore.slam.map import Map
 from geoexplore.slam.matching import search_for_initialization
@@ -134,6 +134,7 @@ class Slam:
         self._timings: list[FrameTiming] = []
         self._frame_index = -1
         self._init_time_s = None
+        self._start = None  # (model, parallax in degrees) of the first map's two-view start
         self._t_first = None
         self.loops = 0
         self.merges = 0
@@ -620,6 +621,9 @@ class Slam:
         with timer("pose_optimization"):
             tv = reconstruct_two_view(ref.features.uv_un[i1], feats.uv_un[i2], self.K, icfg,
                                       seed=self.config.seed + self._frame_index)
+        if tv.ok and tv.parallax_deg > icfg.max_parallax_deg:
+            tv = TwoViewResult(False, f"parallax {tv.parallax_deg:.1f} deg (> {icfg.max_parallax_deg} deg): "
+                               "matches of a repeated texture", tv.model, rh=tv.rh)
         if not tv.ok:
             log.debug("frame %d: no initialisation: %s", self._frame_index, tv.reason)
             if self._frame_index - self._init_ref_index > icfg.max_frames_apart and "static" not in tv.reason:
@@ -636,6 +640,8 @@ class Slam:
         for kf in sorted(self.map.keyframes.values(), key=lambda k: k.id):
             self._close_loops(kf, timer)  # indexes them for place recognition (too few keyframes for a loop)
         self._init_time_s = time.perf_counter() - self._t_first
+        if self._start is None:  # the first map's start, as init_frame and init_time_s
+            self._start = (tv.model, float(tv.parallax_deg))
         self.state = "ok"
         log.info("frame %d: initialised (%s, %d points, parallax %.1f deg)", self._frame_index, tv.model,
                  tv.n_good, tv.parallax_deg)
@@ -805,7 +811,8 @@ class Slam:
         ``local_ba`` holds the number of local BAs applied, how many were solved in the worker
         process, and their mean optimisation time (ms) where they ran; ``global_ba`` the same for
         the deferred global BAs of loops (``LoopConfig.global_ba_lag_frames`` > 0; a GBA run at
-        the loop is not counted).
+        the loop is not counted). ``init_model`` ("H" or "F") and ``init_parallax_deg`` describe the
+        first map's two-view start, as ``init_frame`` does (None before one, or for a loaded map).
         """
         n = len(self._records)
         tracked = sum(1 for r in self._records if r[1] in ("ok", "relocalized"))
@@ -826,6 +833,8 @@ class Slam:
             "merges": self.merges,
             "init_time_s": self._init_time_s,
             "init_frame": init_i,
+            "init_model": self._start[0] if self._start else None,
+            "init_parallax_deg": self._start[1] if self._start else None,
             "fps_excl_init": (len(after) / (ms / 1e3)) if ms > 0 else None,
             # the solver's own time (the per-frame ``local_ba`` stage is what the tracker spent on it)
             "local_ba": self._ba_runner.stats(),

@@ -208,6 +208,64 @@ def test_static_real_camera_does_not_initialise(shared_data):
     assert slam.stats()["keyframes"] == 0 and len(slam.map_points()) == 0
 
 
+def test_a_start_with_more_parallax_than_the_cap_is_refused(room60):
+    """InitConfig.max_parallax_deg: the start the default takes is refused once the cap is below its
+    parallax, and a start taken later stays under the cap."""
+    from dataclasses import replace
+
+    stamps, imgs, _ = room60
+    cfg = SlamConfig()
+    first = run(imgs[:40], stamps[:40], cfg)[0].stats()
+    assert first["init_model"] in ("H", "F")
+    assert cfg.init.min_parallax_deg <= first["init_parallax_deg"] <= cfg.init.max_parallax_deg
+    capped = replace(cfg, init=replace(cfg.init, max_parallax_deg=first["init_parallax_deg"] - 1e-6))
+    s = run(imgs[:40], stamps[:40], capped)[0].stats()
+    assert s["init_frame"] is None or s["init_frame"] > first["init_frame"]
+    if s["init_frame"] is not None:
+        assert s["init_parallax_deg"] <= capped.init.max_parallax_deg
+
+
+def _translation_error_deg(slam, seq) -> float:
+    """Angle between the start's translation (keyframe 0 to 1) and the true one, degrees."""
+    gt = seq.groundtruth_cam
+    k0, k1 = slam.map.keyframes[0], slam.map.keyframes[1]
+    T0, T1 = (gt.poses_se3[int(np.argmin(np.abs(gt.timestamps - k.timestamp)))] for k in (k0, k1))
+    t_true, t_est = (np.linalg.inv(T1) @ T0)[:3, 3], k1.T_cam_world[:3, 3]
+    return float(np.degrees(np.arccos(np.clip(t_true @ t_est / np.linalg.norm(t_true) / np.linalg.norm(t_est), -1, 1))))
+
+
+@pytest.mark.slow
+def test_testworld_turn_does_not_start_on_the_sky_boxs_aliases(shared_data, tmp_path):
+    """testworld V2_01 (the real EuRoC flight fitted to the world) turns 19 degrees in its first 4 s.
+    The true matches leave the search window and the tiled sky box leaves matches one texture period
+    off, which a homography fits with a 21-degree parallax and a translation 99 degrees off the truth.
+    Without the cap that start is taken; with it, no start is."""
+    from dataclasses import replace
+
+    from geoexplore.cli.main import main as cli
+    from geoexplore.io.sequences import open_sequence
+
+    out = tmp_path / "seq"
+    assert cli(["sim", "record", "--world", "testworld", "--trajectory",
+                str(shared_data / "euroc_trajectories" / "V2_01_easy.txt"), "--fit-to-world", "--heading",
+                "velocity", "--duration", "5", "--out", str(out)]) == 0
+    seq = open_sequence(out)
+
+    def start(cfg):
+        slam = Slam(seq.camera, cfg)
+        for t, im in seq:
+            if slam.track(im, t).state == "ok":
+                return slam
+        return None
+
+    cfg = SlamConfig()
+    old = start(replace(cfg, init=replace(cfg.init, max_parallax_deg=float("inf"))))
+    assert old is not None and old.stats()["init_parallax_deg"] > cfg.init.max_parallax_deg
+    assert _translation_error_deg(old, seq) > 90.0  # the failure the cap is for
+    new = start(cfg)
+    assert new is None or _translation_error_deg(new, seq) < 60.0
+
+
 @pytest.mark.slow
 def test_full_room_orbit_targets():
     """Issue 4 targets on the room orbit: >= 95 % tracked, ATE <= 1 % and <= 5 cm, cloud median <= 5 cm."""
