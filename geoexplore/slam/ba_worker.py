@@ -16,6 +16,9 @@ queued in front of the local BAs, its second of work would hold them, and so tra
 
 import atexit
 import logging
+import queue
+import threading
+import time
 from concurrent.futures import Future
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
@@ -109,12 +112,29 @@ def solve(problem: BAProblem) -> BASolution:
     poses = {int(k): T for k, T in zip(problem.kf_ids.tolist(), problem.poses)}
     res = backend.local_bundle_adjust(poses, set(problem.fixed_ids), (problem.pt_ids, problem.xyz),
                                       problem.observations, problem.K, iterations=0,
-                                      first_pass_iterations=problem.iterations)
+                                      first_pass_iterations=problem.iterations,
+                                      release=_RELEASE.put if _RELEASE is not None else None)
     return BASolution.from_result(res, *res.extra.get("point_rows", (problem.pt_ids, problem.xyz)))
 
 
+#: In a worker process: the GTSAM objects of finished BAs, freed by :func:`_release_later`.
+_RELEASE: queue.SimpleQueue | None = None
+
+
+def _release_later(q: queue.SimpleQueue) -> None:
+    """Free each BA's GTSAM objects once its solution has gone back: the tracker waits for the
+    solution, not for the worker's clean-up, which then overlaps the tracker's work."""
+    while True:
+        item = q.get()
+        time.sleep(0.002)  # sending the solution takes ~0.2 ms; the worker then idles until the next BA
+        del item
+
+
 def _init_worker() -> None:
+    global _RELEASE
     backend._gtsam()  # import GTSAM once, at start-up, not inside the first BA
+    _RELEASE = queue.SimpleQueue()
+    threading.Thread(target=_release_later, args=(_RELEASE,), name="ba-release", daemon=True).start()
 
 
 def _shared_pool(name: str = "local"):

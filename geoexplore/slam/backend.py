@@ -473,6 +473,7 @@ def local_bundle_adjust(
     huber_delta: float = HUBER_2DOF,
     first_pass_iterations: int = 5,
     rel_tol: float = 1e-4,
+    release=None,
 ) -> BAResult:
     """Local bundle adjustment of keyframe poses and map points in GTSAM (ORB-SLAM's LocalBundleAdjustment).
 
@@ -510,13 +511,17 @@ def local_bundle_adjust(
         LM stops early when the relative cost decrease falls below this. 1e-4 instead of GTSAM's
         1e-5 saves ~3 of 8 iterations on a 10-keyframe window for a 0.01 % higher cost and a
         0.1 mm different pose (benchmarks/bench_backend.py).
+    release : callable, optional
+        Given each pass's GTSAM graph, values and result, which are otherwise freed as the call returns
+        (~1.4 ms for the ~3600 factors of a maze BA). The BA worker frees them after it has sent the
+        solution (:mod:`geoexplore.slam.ba_worker`).
 
     Returns
     -------
     BAResult
     """
     return _bundle_adjust(kf_poses, fixed_kf_ids, point_xyz, observations, K, iterations, chi2, scale_factor,
-                          huber_delta, first_pass_iterations, robust_first=True, rel_tol=rel_tol)
+                          huber_delta, first_pass_iterations, robust_first=True, rel_tol=rel_tol, release=release)
 
 
 def _point_rows(point_xyz) -> tuple[np.ndarray, np.ndarray]:
@@ -544,7 +549,7 @@ def _point_rows(point_xyz) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _bundle_adjust(kf_poses, fixed_kf_ids, point_xyz, observations, K, iterations, chi2, scale_factor, huber_delta,
-                   first_pass_iterations, robust_first, rel_tol=1e-4):
+                   first_pass_iterations, robust_first, rel_tol=1e-4, release=None):
     gtsam = _gtsam()
     from gtsam.symbol_shorthand import L, X
 
@@ -618,12 +623,14 @@ def _bundle_adjust(kf_poses, fixed_kf_ids, point_xyz, observations, K, iteration
             values.insert(pt_keys[r], cur_P[r])
         graph = gtsam.NonlinearFactorGraph()
         models = robust_models if robust else base_models
+        add = graph.add
+        # one factor per observation, in observation order; the loop is the Python cost of a BA
         for o in np.flatnonzero(use).tolist():
             cam = cameras.get(obs_kf[o])
             if cam is None:
-                graph.add(factor(uv_rows[o], models[level_of[o]], obs_xkey[o], obs_lkey[o], cal))
+                add(factor(uv_rows[o], models[level_of[o]], obs_xkey[o], obs_lkey[o], cal))
             else:
-                graph.add(tri_factor(cam, uv_rows[o], models[level_of[o]], obs_lkey[o]))
+                add(tri_factor(cam, uv_rows[o], models[level_of[o]], obs_lkey[o]))
         # eliminate the landmarks first and the poses last (the Schur complement of BA): faster than COLAMD
         ordering = gtsam.Ordering()
         for r in rows.tolist():
@@ -640,14 +647,17 @@ def _bundle_adjust(kf_poses, fixed_kf_ids, point_xyz, observations, K, iteration
             cur_poses[i] = _T_cam_world_from_pose3(result.atPose3(X(i)))
         # every Point3 of the result, in key order: the rows above
         cur_P[rows] = gtsam.utilities.extractPoint3(result).reshape(-1, 3)
+        if release is not None:  # freeing thousands of factors takes ~1.4 ms: let the caller do it later
+            release((graph, values, result))
 
     active = np.isfinite(chi_before)  # points behind a camera would make the factor throw
     try:
         if first_pass_iterations > 0:
             run_pass(active, robust_first, first_pass_iterations)
-            chi_mid, _ = _obs_chi2(K, cur_poses, cur_P[row], groups, uv, inv_sigma)
-            # ORB-SLAM: drop outliers and points behind the camera, then optimise without the kernel
-            active = chi_mid <= chi2
+            if iterations > 0:
+                chi_mid, _ = _obs_chi2(K, cur_poses, cur_P[row], groups, uv, inv_sigma)
+                # ORB-SLAM: drop outliers and points behind the camera, then optimise without the kernel
+                active = chi_mid <= chi2
         if iterations > 0:
             run_pass(active, False, iterations)
     except RuntimeError as exc:

@@ -173,6 +173,46 @@ def test_worker_solution_is_the_inline_one_bit_for_bit(fresh_ba_pool):
     assert not np.array_equal(ref.xyz, problem.xyz)
 
 
+def test_released_gtsam_objects_change_nothing(fresh_ba_pool):
+    """local_bundle_adjust(release=...) hands over the graph, values and result of its pass instead of
+    freeing them, and solves the same problem bit for bit."""
+    import gtsam
+
+    from geoexplore.slam import backend
+
+    scene, m, kfs, _ = _slow_sideways_map(n_views=21, step=0.006)
+    p = LocalMapper(m, scene.camera.K, MappingConfig())._ba_problem(kfs[-2])[0]
+    poses = {int(k): T for k, T in zip(p.kf_ids.tolist(), p.poses)}
+    kept = []
+    runs = [backend.local_bundle_adjust(poses, set(p.fixed_ids), (p.pt_ids, p.xyz), p.observations, p.K,
+                                        iterations=0, first_pass_iterations=p.iterations, release=r)
+            for r in (None, kept.append)]
+    assert [type(x) for x in kept[0]] == [gtsam.NonlinearFactorGraph, gtsam.Values, gtsam.Values] and len(kept) == 1
+    assert kept[0][0].size() == runs[0].extra["n_factors"]
+    for a, b in zip(*(r.extra["point_rows"] for r in runs)):
+        assert np.array_equal(a, b)
+    assert all(np.array_equal(runs[0].kf_poses[k], runs[1].kf_poses[k]) for k in runs[0].kf_poses)
+    assert runs[0].outlier_observations == runs[1].outlier_observations
+
+
+def test_the_worker_frees_released_objects_later():
+    import queue
+    import threading
+
+    from geoexplore.slam import ba_worker
+
+    freed = threading.Event()
+
+    class Tracked:
+        def __del__(self):
+            freed.set()
+
+    q = queue.SimpleQueue()
+    threading.Thread(target=ba_worker._release_later, args=(q,), daemon=True).start()
+    q.put((Tracked(),))
+    assert freed.wait(5.0)
+
+
 def test_deferred_ba_lands_after_its_lag_with_the_immediate_result(fresh_ba_pool):
     scene, m_now, kfs_now, _ = _slow_sideways_map(n_views=21, step=0.006)
     LocalMapper(m_now, scene.camera.K, MappingConfig(ba_lag_frames=0)).bundle_adjust(kfs_now[-2])
