@@ -624,7 +624,7 @@ def _bundle_adjust(kf_poses, fixed_kf_ids, point_xyz, observations, K, iteration
         graph = gtsam.NonlinearFactorGraph()
         models = robust_models if robust else base_models
         add = graph.add
-        # one factor per observation, in observation order; the loop is the Python cost of a BA
+        # one factor per observation, in observation order
         for o in np.flatnonzero(use).tolist():
             cam = cameras.get(obs_kf[o])
             if cam is None:

@@ -640,7 +640,7 @@ class Slam:
         for kf in sorted(self.map.keyframes.values(), key=lambda k: k.id):
             self._close_loops(kf, timer)  # indexes them for place recognition (too few keyframes for a loop)
         self._init_time_s = time.perf_counter() - self._t_first
-        if self._start is None:  # the first map's start, as init_frame and init_time_s
+        if self._start is None:  # the first map's start, as init_frame counts it
             self._start = (tv.model, float(tv.parallax_deg))
         self.state = "ok"
         log.info("frame %d: initialised (%s, %d points, parallax %.1f deg)", self._frame_index, tv.model,
