@@ -126,7 +126,7 @@ def _release_later(q: queue.SimpleQueue) -> None:
     solution, not for the worker's clean-up, which then overlaps the tracker's work."""
     while True:
         item = q.get()
-        time.sleep(0.002)  # sending the solution takes ~0.2 ms; the worker then idles until the next BA
+        time.sleep(0.002)  # the solution reaches the tracker in ~0.7 ms (session 13); then the worker idles
         del item
 
 
