@@ -28,6 +28,10 @@ class SlamError(GeoexploreError):
     """SLAM cannot run on the given input (e.g. fewer than 2 usable frames)."""
 
 
+class SlamConfigError(SlamError, ValueError):
+    """A SLAM configuration field out of its range; the message names the field and its value."""
+
+
 class SimError(GeoexploreError):
     """Simulator configuration or input error (unknown world, start outside Omega, ...)."""
 

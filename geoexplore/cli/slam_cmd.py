@@ -139,6 +139,10 @@ def run(args) -> int:
         raise SlamError(f"--max-frames must be >= 2, got {args.max_frames}")
     if not args.downscale > 0 or args.downscale > 4:
         raise SlamError(f"--downscale must be in (0, 4], got {args.downscale}")
+    if args.features < 1:
+        raise SlamError(f"--features must be >= 1, got {args.features}")
+    if args.seed < 0:
+        raise SlamError(f"--seed must be >= 0, got {args.seed}")
     try:
         seq = open_sequence(args.sequence, skip_missing=args.skip_missing, camera=args.camera)
     except InputFormatError as exc:

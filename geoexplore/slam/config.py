@@ -1,11 +1,37 @@
 """Frozen configuration of the SLAM system (ORB-SLAM2/3's parameters as defaults).
 
 Every stage takes its own small frozen dataclass; :class:`SlamConfig` bundles them.
-Nothing here is mutable or module-global.
+Nothing here is mutable or module-global. Each dataclass checks its fields when it is made, so a
+bad value fails at once with :class:`~geoexplore.errors.SlamConfigError` naming the field, not
+frames later inside a RANSAC or a BA.
 """
 
 import math
+import numbers
 from dataclasses import dataclass, field
+
+from geoexplore.errors import SlamConfigError
+
+
+def _fail(config, name: str, what: str):
+    raise SlamConfigError(f"{type(config).__name__}.{name} must be {what}, got {getattr(config, name)!r}")
+
+
+def _integers_at_least(config, low: int, *names: str) -> None:
+    """Each field is an integer >= ``low`` (a bool or a float such as 2.5 is refused)."""
+    for name in names:
+        v = getattr(config, name)
+        if isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < low:
+            _fail(config, name, f"an integer >= {low}")
+
+
+def _numbers_in(config, low: float, high: float, *names: str, open_low: bool = False) -> None:
+    """Each field is a real number in [low, high] ((low, high] with ``open_low``); NaN is refused."""
+    for name in names:
+        v = getattr(config, name)
+        real = isinstance(v, numbers.Real) and not isinstance(v, bool)
+        if not (real and (v > low if open_low else v >= low) and v <= high):
+            _fail(config, name, f"a number in {'(' if open_low else '['}{low}, {high}]")
 
 
 @dataclass(frozen=True)
@@ -35,6 +61,13 @@ class OrbConfig:
     fast_min_threshold: int = 7
     cell_size: int = 30
     method: str = "orbslam"
+
+    def __post_init__(self):
+        if self.method not in ("orbslam", "opencv"):
+            _fail(self, "method", "'orbslam' or 'opencv'")
+        _integers_at_least(self, 1, "n_features", "n_levels", "cell_size")
+        _integers_at_least(self, 0, "fast_threshold", "fast_min_threshold")
+        _numbers_in(self, 1.0, math.inf, "scale_factor", open_low=True)
 
 
 @dataclass(frozen=True)
@@ -86,6 +119,15 @@ class InitConfig:
     min_median_flow_px: float = 2.0
     max_frames_apart: int = 30
     min_map_points: int = 50
+
+    def __post_init__(self):
+        _integers_at_least(self, 1, "ransac_iterations", "min_triangulated", "max_frames_apart")
+        _integers_at_least(self, 8, "min_matches")  # the eight-point fundamental matrix
+        _integers_at_least(self, 0, "min_map_points")
+        _numbers_in(self, 0.0, math.inf, "sigma", open_low=True)
+        _numbers_in(self, 0.0, 1.0, "rh_threshold")
+        _numbers_in(self, 0.0, math.inf, "min_parallax_deg", "min_median_flow_px")
+        _numbers_in(self, self.min_parallax_deg, math.inf, "max_parallax_deg", open_low=True)
 
 
 @dataclass(frozen=True)
@@ -146,6 +188,14 @@ class TrackingConfig:
     chi2: float = 5.991
     motion_pose_rounds: int = 2
     reset_max_keyframes: int = 5
+
+    def __post_init__(self):
+        _numbers_in(self, 0.0, math.inf, "motion_search_radius", "local_map_search_radius", "chi2", open_low=True)
+        _numbers_in(self, 0.0, 1.0, "kf_ratio", "busy_kf_ratio")
+        _integers_at_least(self, 0, "min_motion_matches", "min_inliers", "min_inliers_kf", "min_frames_between_kf",
+                           "reset_max_keyframes")
+        _integers_at_least(self, 1, "local_keyframes", "pose_rounds", "motion_pose_rounds")
+        _integers_at_least(self, max(1, self.min_frames_between_kf), "max_frames_between_kf")
 
 
 @dataclass(frozen=True)
@@ -231,6 +281,15 @@ class MappingConfig:
     ba_every: int = 1
     ba_lag_frames: int = 3
 
+    def __post_init__(self):
+        _integers_at_least(self, 1, "covisibility_min_shared", "triangulation_neighbours",
+                           "sparse_triangulation_neighbours", "ba_window", "ba_every")
+        _integers_at_least(self, 0, "sparse_keyframe_points", "ba_fixed", "ba_iterations", "ba_lag_frames")
+        _numbers_in(self, 0.0, math.inf, "min_baseline_depth_ratio", "sparse_baseline_depth_ratio")
+        _numbers_in(self, 0.0, 180.0, "min_parallax_deg", "sparse_parallax_deg", "min_point_parallax_deg",
+                    "ba_min_parallax_deg")
+        _numbers_in(self, 0.0, 1.0, "min_found_ratio", "kf_cull_redundancy")
+
 
 @dataclass(frozen=True)
 class LoopConfig:
@@ -289,10 +348,11 @@ class LoopConfig:
     seed: int = 0
 
     def __post_init__(self):
-        if self.global_ba_lag_frames < 0:
-            raise ValueError(f"global_ba_lag_frames must be >= 0, got {self.global_ba_lag_frames}")
-        if not self.global_ba_lag_per_kobs >= 0:
-            raise ValueError(f"global_ba_lag_per_kobs must be >= 0, got {self.global_ba_lag_per_kobs}")
+        _integers_at_least(self, 0, "min_keyframes", "min_bow_matches", "min_sim3_inliers", "min_total_matches",
+                           "essential_min_weight", "pose_graph_iterations", "global_ba_iterations",
+                           "global_ba_lag_frames", "seed")
+        _integers_at_least(self, 1, "consistency")
+        _numbers_in(self, 0.0, math.inf, "global_ba_lag_per_kobs")
 
     @property
     def global_ba_beside_tracking(self) -> bool:
@@ -350,3 +410,6 @@ class SlamConfig:
     localization_only: bool = False
     ba_worker: bool = True
     cv_threads: int | None = None
+
+    def __post_init__(self):
+        _integers_at_least(self, 0, "seed")  # numpy's generators refuse a negative seed

@@ -212,11 +212,7 @@ class OrbExtractor:
 
         config = config if config is not None else OrbConfig()
 
-        if config.method not in ("orbslam", "opencv"):
-            raise SlamError(f"OrbConfig.method must be 'orbslam' or 'opencv', got {config.method!r}")
-        if config.n_features < 1 or config.n_levels < 1 or not config.scale_factor > 1.0:
-            raise SlamError(f"bad OrbConfig: n_features={config.n_features}, n_levels={config.n_levels}, "
-                            f"scale_factor={config.scale_factor}")
+        # OrbConfig checked its fields when it was made.
         self.config = config
         self.camera = camera
         self._cv2 = cv2

@@ -135,6 +135,14 @@ def test_lags_must_not_be_negative(room_seq, tmp_path, capsys, flag):
     assert not (tmp_path / "o").exists()
 
 
+@pytest.mark.parametrize("flag, value, low", [("--features", "0", 1), ("--seed", "-3", 0)])
+def test_features_and_seed_out_of_range_name_the_flag(room_seq, tmp_path, capsys, flag, value, low):
+    assert main(["slam", str(room_seq), "--out", str(tmp_path / "o"), flag, value]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].endswith(f"{flag} must be >= {low}, got {value}")
+    assert not (tmp_path / "o").exists()
+
+
 def test_global_ba_lag_flag_sets_the_loop_config(room_seq, tmp_path):
     assert main(["slam", str(room_seq), "--out", str(tmp_path / "o"), "--max-frames", "4", "--global-ba-lag", "0"]) == 0
     assert json.loads((tmp_path / "o" / "stats.json").read_text())["config"]["loop"]["global_ba_lag_frames"] == 0
