@@ -83,6 +83,13 @@ class ExploreConfig:
     oracle_travel_heading : bool
         ``oracle_follower="drone"``: the policy's ``travel_heading`` leg times (turn to the direction
         of travel, then to the viewpoint's yaw) instead of FUEL's ``max(distance / v, |Δyaw| / w)``.
+    oracle_opening_sweep : bool
+        ``oracle_follower="drone"``: ``gain`` opens with a climb to 60 % of Ω's height while turning,
+        then a full turn there (``PolicyConfig.opening_sweep``, :mod:`geoexplore.planning.sweep`).
+        Off by default: in the room it shortened the median time to 90 % coverage from 14.1 to
+        12.1 s over 30 seeds, but those runs touched obstacles twice where the default touched none.
+        Like a take-off, the climb goes up into space the front camera has not seen: keep it off in
+        a world with overhangs above the start.
     landmark_obstacles : int
         slam mode: a voxel hit by the map points of this many keyframe scans stays an obstacle for
         the planner even when later free-space rays clear it in the map (thin structures such as
@@ -122,6 +129,7 @@ class ExploreConfig:
     look_around_rate: float = 0.5
     oracle_follower: str = "drone"
     oracle_travel_heading: bool = False
+    oracle_opening_sweep: bool = False
     landmark_obstacles: int = 4
     keep_trajectory_every: int = 1
     drone: object = None
@@ -198,5 +206,5 @@ class ExploreConfig:
                 "resolution", "max_range", "oracle_scan_rate_hz", "oracle_stride_px", "replan_period_s",
                 "coverage_period_s", "stuck_after_s", "no_init_after_s", "coverage_samples", "surface_samples",
                 "renderer", "init_speed", "scale_flight_m", "oracle_follower", "oracle_travel_heading",
-                "landmark_obstacles")
+                "oracle_opening_sweep", "landmark_obstacles")
         return {k: getattr(self, k) for k in keys}

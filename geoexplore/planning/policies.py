@@ -47,6 +47,7 @@ from geoexplore.errors import PlanningError
 from geoexplore.messages import VelocityCommand
 from geoexplore.planning.collision import CollisionChecker, CollisionConfig
 from geoexplore.planning.snapshot import Path, PlanFailure, PlannerSnapshot, wrap_angle
+from geoexplore.planning.sweep import OpeningSweep
 
 log = logging.getLogger(__name__)
 
@@ -163,6 +164,15 @@ class PolicyConfig:
         ``gain`` (tour mode): its collision checker grows the body radius by this much, metres.
         Its goals sweep along walls and past thin structures (the room's ladder) that the map
         holds only in part; the margin keeps those paths off them.
+    opening_sweep : bool
+        ``gain``: before its first path, climb to ``sweep_height`` of Ω's height while turning at
+        ``yaw_rate_max``, then turn once more in full there (:mod:`geoexplore.planning.sweep`). Off
+        by default: turning in place costs monocular SLAM its track; the exploration loop turns it
+        on in oracle mode with the drone-limit follower.
+    sweep_height : float
+        The sweep's vantage height, as a fraction of Ω's height from its floor (0.6).
+    vz_max : float
+        The sweep's climb rate, m/s (the loop sets the follower's).
     """
 
     collision: CollisionConfig = field(default_factory=CollisionConfig)
@@ -194,6 +204,9 @@ class PolicyConfig:
     path_margin: float = 0.1
     look_along: bool = False
     look: object | None = None
+    opening_sweep: bool = False
+    sweep_height: float = 0.6
+    vz_max: float = 0.7
 
     def __post_init__(self):
         if self.seed <= 0:
@@ -206,6 +219,9 @@ class PolicyConfig:
             raise PlanningError("refine_clusters and gain_targets must be >= 1")
         if not (0.0 <= self.commit_fraction <= 1.0 and 0.0 <= self.min_gain_fraction <= 1.0):
             raise PlanningError("commit_fraction and min_gain_fraction must be in [0, 1]")
+        if not (0.0 <= self.sweep_height <= 1.0 and self.vz_max > 0):
+            raise PlanningError(f"sweep_height must be in [0, 1] and vz_max > 0, got {self.sweep_height}, "
+                                f"{self.vz_max}")
         if self.gain_model not in ("visible", "cluster"):
             raise PlanningError(f"gain_model must be 'visible' or 'cluster', got {self.gain_model!r}")
         if self.path_margin < 0:
@@ -500,6 +516,11 @@ class GainPlanner(FrontierPlanner):
         super().__init__(config)
         self._target_size = 0
         self._targets_cache = None  # (snapshot, targets): the visible gain's targets of the last snapshot
+        cfg = self.config
+        self._sweep = None
+        if cfg.opening_sweep:
+            self._sweep = OpeningSweep(cfg.sweep_height, cfg.vz_max, cfg.yaw_rate_max,
+                                       self.collision_config().radius)
 
     def collision_config(self) -> CollisionConfig:
         """``PolicyConfig.collision`` with the body radius grown by ``path_margin`` (tour mode)."""
@@ -509,6 +530,11 @@ class GainPlanner(FrontierPlanner):
         return dataclasses.replace(c, radius=c.radius + self.config.path_margin)
 
     def plan(self, snapshot: PlannerSnapshot) -> PlanResult:
+        if self._sweep is not None:
+            cmd = self._sweep.command(snapshot)
+            if cmd is not None:
+                return cmd
+            self._sweep = None
         checker = self.bind(snapshot)
         self._check_reached(snapshot)
         if self.config.global_tour:

@@ -116,6 +116,31 @@ def test_oracle_flies_by_the_drone_limits_and_slam_by_the_slam_safe_ones(room):
     assert slam_cfg == replace(SlamConfig(), loop=replace(SlamConfig().loop, global_ba_lag_frames=0))
 
 
+def test_the_opt_in_opening_sweep_climbs_turns_and_sees_more_of_the_room_early(room):
+    from geoexplore.messages import VelocityCommand
+
+    def run(sweep):
+        ex = Explorer(ExploreConfig(world="room", mode="oracle", max_time_s=4.0, seed=0, coverage_period_s=0.5,
+                                    oracle_opening_sweep=sweep), world=room)
+        z, cmds = [], []
+        while not ex.done:
+            ex.step()
+            z.append(float(ex.drone.position[2]))
+            cmds.append(ex._planner_cmd)
+        return ex, np.array(z), cmds
+
+    off, z_off, c_off = run(False)
+    on, z_on, c_on = run(True)
+    assert not off.planner.config.opening_sweep and on.planner.config.opening_sweep
+    assert on.planner.config.vz_max == on.follower.config.vz_max == 1.0
+    assert all(c is None for c in c_off)
+    sweeping = [c for c in c_on if isinstance(c, VelocityCommand)]
+    assert sweeping and all(c.yaw_rate == on.planner.config.yaw_rate_max for c in sweeping)
+    assert abs(z_on[-1] - 2.4) < 0.15 and z_off.max() < 2.0  # 60 % of the room's 4 m
+    # turning up there sees most of the room at once (measured: 0.71 against 0.41 at 4 s)
+    assert on.coverage_rows[-1][1] > off.coverage_rows[-1][1] + 0.2
+
+
 def test_slam_landmarks_seen_by_enough_keyframe_scans_become_planner_obstacles():
     from geoexplore.sim.world import load_world
 
