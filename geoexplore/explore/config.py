@@ -86,8 +86,9 @@ class ExploreConfig:
     oracle_opening_sweep : bool
         ``oracle_follower="drone"``: ``gain`` opens with a climb to 60 % of Ω's height while turning,
         then a full turn there (``PolicyConfig.opening_sweep``, :mod:`geoexplore.planning.sweep`).
-        Off by default: in the room it shortened the median time to 90 % coverage from 14.1 to
-        12.1 s over 30 seeds, but those runs touched obstacles twice where the default touched none.
+        Off by default for now: in the room it shortened the median time to 90 % coverage from
+        14.1 to 12.1 s over 90 seeds; it changes which runs touch an obstacle (3 of 90, against 4 of
+        90 without it), contacts that come from replanning in flight (docs/benchmarks/explore.md).
         Like a take-off, the climb goes up into space the front camera has not seen: keep it off in
         a world with overhangs above the start.
     landmark_obstacles : int

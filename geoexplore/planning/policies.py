@@ -167,8 +167,8 @@ class PolicyConfig:
     opening_sweep : bool
         ``gain``: before its first path, climb to ``sweep_height`` of Ω's height while turning at
         ``yaw_rate_max``, then turn once more in full there (:mod:`geoexplore.planning.sweep`). Off
-        by default: turning in place costs monocular SLAM its track; the exploration loop turns it
-        on in oracle mode with the drone-limit follower.
+        by default: turning in place costs monocular SLAM its track; in oracle mode with the
+        drone-limit follower ``ExploreConfig.oracle_opening_sweep`` turns it on.
     sweep_height : float
         The sweep's vantage height, as a fraction of Ω's height from its floor (0.6).
     vz_max : float

@@ -5,10 +5,11 @@ of a room is in view only near the far walls, and a policy that flies low leaves
 ceiling for last (in the room the top 0.8 m held 12 of the 23 % still unknown at 12 s). A turn at
 60 % of Ω's height sees floor to ceiling beyond a few metres in every direction at once.
 
-Measured (docs/benchmarks/explore.md, session 18; oracle mode, room seeds 0-29, 150 s): the median
-time to 90 % coverage fell from 14.1 to 12.1 s (to 11.1 s with a fixed 5.2 s sweep), but the runs
-touched an obstacle 2 (3) times in 30 where the default flight touched none, and in testworld it
-made no difference. So it is off by default.
+Measured (docs/benchmarks/explore.md, session 18; oracle mode, room seeds 0-89, 150 s): the median
+time to 90 % coverage fell from 14.1 to 12.1 s (mean 14.4 -> 12.9 s; median ratio against
+``nearest`` 1.42 -> 1.62), testworld seeds 0-5 were unchanged (mean 337 -> 336 s). Off by default
+for now: it changes which of the room's runs touch an obstacle (3 of 90 with it, 4 of 90 without,
+``nearest`` 4 of 60), and those contacts come from replanning in flight, which is not fixed yet.
 
 It is a sequence of velocity commands (the loop then asks the planner every step): yaw at the full
 rate, and climb (or descend) toward the vantage height. The sweep ends one full turn (``2 pi / yaw
