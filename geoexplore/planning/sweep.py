@@ -24,7 +24,7 @@ into, as at take-off. Worlds with overhangs above the start should leave the swe
 """
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -60,11 +60,13 @@ class OpeningSweep:
     yaw_rate: float
     body_radius: float
     tolerance: float = 0.1
-    t0: float | None = None
-    t_level: float | None = None  # when the drone reached the vantage height (or its climb was blocked)
-    target_z: float = 0.0
-    deadline: float = 0.0
-    done: bool = False
+    # state, set by command(): the first stamp, when the drone reached the vantage height (or its climb
+    # was blocked), the vantage height, the latest end, and whether the sweep is over
+    t0: float | None = field(default=None, init=False)
+    t_level: float | None = field(default=None, init=False)
+    target_z: float = field(default=0.0, init=False)
+    deadline: float = field(default=0.0, init=False)
+    done: bool = field(default=False, init=False)
 
     def command(self, snapshot) -> VelocityCommand | None:
         """The next command of the sweep, or None once it is over (then the policy plans paths).
