@@ -17,12 +17,14 @@ def _fail(config, name: str, what: str):
     raise SlamConfigError(f"{type(config).__name__}.{name} must be {what}, got {getattr(config, name)!r}")
 
 
-def _integers_at_least(config, low: int, *names: str) -> None:
-    """Each field is an integer >= ``low`` (a bool or a float such as 2.5 is refused)."""
+def _integers_at_least(config, low: int, *names: str, none_ok: bool = False) -> None:
+    """Each field is an integer >= ``low`` (a bool or a float such as 2.5 is refused), or None with ``none_ok``."""
     for name in names:
         v = getattr(config, name)
+        if none_ok and v is None:
+            continue
         if isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < low:
-            _fail(config, name, f"an integer >= {low}")
+            _fail(config, name, f"{'None or ' if none_ok else ''}an integer >= {low}")
 
 
 def _numbers_in(config, low: float, high: float, *names: str, open_low: bool = False) -> None:
@@ -413,3 +415,4 @@ class SlamConfig:
 
     def __post_init__(self):
         _integers_at_least(self, 0, "seed")  # numpy's generators refuse a negative seed
+        _integers_at_least(self, 0, "cv_threads", none_ok=True)  # checked here, so a bad value starts no BA worker

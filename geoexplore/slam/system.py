@@ -82,11 +82,6 @@ def _cv2_error():
     return cv2.error
 
 
-def _check_cv_threads(cv_threads) -> None:
-    if cv_threads is not None and (isinstance(cv_threads, bool) or not isinstance(cv_threads, int) or cv_threads < 0):
-        raise SlamError(f"SlamConfig.cv_threads must be None or an int >= 0, got {cv_threads!r}")
-
-
 def _set_cv_threads(cv_threads, ba_worker: bool) -> None:
     """Size OpenCV's thread pool in this process (``SlamConfig.cv_threads``; None: leave the BA worker a core)."""
     import os
@@ -119,7 +114,6 @@ class Slam:
         for attr in ("K", "width", "height", "undistort_pixels"):
             if not hasattr(camera, attr):
                 raise SlamError(f"camera must be a PinholeCamera, got {type(camera).__name__}")
-        _check_cv_threads(config.cv_threads)  # before any work: a bad value starts no worker
         self.camera = camera
         self.config = config
         self.K = np.asarray(camera.K, np.float64)

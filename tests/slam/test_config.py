@@ -40,7 +40,8 @@ BAD = [
     (LoopConfig, "essential_min_weight", -1),
     (LoopConfig, "pose_graph_iterations", -1), (LoopConfig, "global_ba_iterations", -1),
     (LoopConfig, "global_ba_lag_frames", -1), (LoopConfig, "global_ba_lag_per_kobs", math.nan),
-    (LoopConfig, "seed", -1), (SlamConfig, "seed", -1),
+    (LoopConfig, "seed", -1), (SlamConfig, "seed", -1), (SlamConfig, "cv_threads", -1),
+    (SlamConfig, "cv_threads", 1.5),
 ]
 
 
@@ -60,7 +61,7 @@ def test_a_field_out_of_range_is_refused_by_name(cls, name, value):
 def test_every_ranged_field_is_covered():
     """A field added to a stage without a range check (or without a case above) fails here."""
     unchecked = {"orb", "init", "tracking", "mapping", "loop", "local_ba", "loop_closing", "localization_only",
-                 "ba_worker", "cv_threads", "global_ba"}  # sub-configs, flags, and cv_threads (checked by Slam)
+                 "ba_worker", "global_ba"}  # sub-configs and flags
     covered = {(c, n) for c, n, _ in BAD}
     for cls in CONFIGS:
         for f in dataclasses.fields(cls):
