@@ -188,6 +188,7 @@ class Explorer:
         self._failed = False
         self._recovering = False  # a back-off or retrace ran since the last replan
         self._last_points = np.zeros((0, 3))
+        self._v_body = np.zeros(3)  # navdata body velocity of the current step, m/s
         self._hit_scans: dict = {}  # slam mode: packed voxel key -> keyframe scans whose points hit it
         self._landmarks: list = []  # voxel centres that stay obstacles for the planner
         self._est = start.copy() if self.slam is None else None
@@ -354,6 +355,7 @@ class Explorer:
         # the loop's sensors: navdata, the bumper (/colliding) and the camera image
         nav = self.drone.navdata()
         p_dr = self.dead_reckoning.update(nav)
+        self._v_body = np.array([nav.vx_mm_s, nav.vy_mm_s, nav.vz_mm_s], dtype=np.float64) / 1000.0
         colliding = self.drone.colliding
 
         # --- perception
@@ -542,10 +544,12 @@ class Explorer:
 
         # the frontiers first: their new viewpoints build the map's free bit set, which the snapshot then shares
         frontiers = self.frontiers.frontiers
+        # navdata's body velocity turned into the frame the planner plans in (the estimate's)
+        velocity = np.asarray(T_world_body)[:3, :3] @ self._v_body
         return PlannerSnapshot(t, T_world_body, self.map.snapshot(), self.omega, frontiers=frontiers,
                                points=self._last_points, colliding=bool(colliding), tracking=tracking,
                                obstacles=self._landmark_points(),
-                               map_version=self.map.scan_count)
+                               map_version=self.map.scan_count, velocity=velocity)
 
     def _landmark_points(self) -> np.ndarray:
         """(k, 3) centres of the landmark voxels (slam mode), world frame, metres."""

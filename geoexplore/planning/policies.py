@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Protocol, runtime_checkable
@@ -161,9 +162,18 @@ class PolicyConfig:
     look : LookConfig or None
         ``look_along``'s stations and limits (None: the defaults).
     path_margin : float
-        ``gain`` (tour mode): its collision checker grows the body radius by this much, metres.
-        Its goals sweep along walls and past thin structures (the room's ladder) that the map
-        holds only in part; the margin keeps those paths off them.
+        The frontier policies' collision checker grows the body radius by this much, metres
+        (``gain`` in its greedy mode, ``global_tour=False``, keeps the bare radius of the first
+        release). Paths sweep along walls and past thin structures (the room's ladder) that the
+        map holds only in part; the margin keeps them off those.
+    motion_lead : float
+        Seconds. A path planned while the drone moves faster than ``lead_min_speed`` begins with
+        the straight segment to where the drone will be this long on at its current velocity
+        (``PlannerSnapshot.velocity``), when that segment is valid, and RRT* plans from there
+        (``plan_path(lead=...)``): with its velocity lag and acceleration limit the drone drifts
+        0.3-0.6 m before it turns onto a path that starts where it is. 0 turns it off.
+    lead_min_speed : float
+        Below this speed, m/s, paths start at the drone.
     opening_sweep : bool
         ``gain``: before its first path, climb to ``sweep_height`` of Ω's height while turning at
         ``yaw_rate_max``, then turn once more in full there (:mod:`geoexplore.planning.sweep`). Off
@@ -202,6 +212,8 @@ class PolicyConfig:
     view_range: float | None = None
     camera: object | None = None
     path_margin: float = 0.1
+    motion_lead: float = 0.4
+    lead_min_speed: float = 0.3
     look_along: bool = False
     look: object | None = None
     opening_sweep: bool = False
@@ -224,8 +236,10 @@ class PolicyConfig:
                                 f"{self.vz_max}")
         if self.gain_model not in ("visible", "cluster"):
             raise PlanningError(f"gain_model must be 'visible' or 'cluster', got {self.gain_model!r}")
-        if self.path_margin < 0:
-            raise PlanningError(f"path_margin must be >= 0, got {self.path_margin}")
+        for name in ("path_margin", "motion_lead", "lead_min_speed"):
+            v = getattr(self, name)
+            if not (v >= 0 and math.isfinite(v)):
+                raise PlanningError(f"{name} must be finite and >= 0, got {v}")
         if self.visible_targets < 1:
             raise PlanningError(f"visible_targets must be >= 1, got {self.visible_targets}")
         if self.consistency < 0:
@@ -334,16 +348,29 @@ class FrontierPlanner:
         return self.checker
 
     def collision_config(self) -> CollisionConfig:
-        """The checker's configuration (``PolicyConfig.collision``)."""
-        return self.config.collision
+        """``PolicyConfig.collision`` with the body radius grown by ``path_margin``."""
+        c = self.config.collision
+        if self.config.path_margin <= 0:
+            return c
+        return dataclasses.replace(c, radius=c.radius + self.config.path_margin)
 
-    def plan_to(self, checker, start, goal, goal_yaw=None, frontier_id=None) -> Path | PlanFailure:
-        """RRT* from ``start`` to ``goal`` with this planner's next seed."""
+    def lead_point(self, snapshot: PlannerSnapshot) -> np.ndarray | None:
+        """(3,) where the drone will be ``motion_lead`` seconds on, metres; None when it is slower
+        than ``lead_min_speed`` or the lead is off."""
+        cfg = self.config
+        v = snapshot.velocity
+        if cfg.motion_lead <= 0 or float(np.linalg.norm(v)) <= cfg.lead_min_speed:
+            return None
+        return snapshot.position + cfg.motion_lead * v
+
+    def plan_to(self, checker, start, goal, goal_yaw=None, frontier_id=None, lead=None) -> Path | PlanFailure:
+        """RRT* from ``start`` (through ``lead`` first when given, see :meth:`lead_point`) to
+        ``goal`` with this planner's next seed."""
         from geoexplore.planning.rrt_star import plan_path
 
         self._runs += 1
         return plan_path(checker, start, goal, goal_yaw=goal_yaw, config=self._rrt_config(),
-                         seed=self.config.seed + self._runs, frontier_id=frontier_id)
+                         seed=self.config.seed + self._runs, frontier_id=frontier_id, lead=lead)
 
     def _frontier_alive(self, snapshot: PlannerSnapshot) -> bool:
         fid = self.current.frontier_id
@@ -384,6 +411,21 @@ class FrontierPlanner:
             log.debug("replan: path turned invalid")
             return False
         return True
+
+    def _cannot_turn(self, snapshot: PlannerSnapshot, checker: CollisionChecker) -> bool:
+        """True when the drone flies too fast to turn onto a new path here: no motion lead is
+        valid (:func:`~geoexplore.planning.rrt_star.reachable_lead`), while the current path ahead
+        still is. It then keeps that path (whose frontier may be gone) instead of a new one that
+        starts with a turn its momentum would carry it wide of."""
+        lead = self.lead_point(snapshot)
+        if lead is None or self.current is None or snapshot.colliding:
+            return False
+        from geoexplore.planning.rrt_star import reachable_lead
+
+        if reachable_lead(checker, snapshot.position, lead) is not None:
+            return False
+        rest = self._remaining(snapshot.position)
+        return rest is not None and checker.is_path_valid(rest)
 
     def _note_visit(self, p):
         r = 3 * self.config.goal_reached
@@ -438,7 +480,8 @@ class FrontierPlanner:
         last = None
         for c in ranked[: self.config.max_candidates]:
             tried += 1
-            path = self.plan_to(checker, snapshot.position, c.position, c.yaw, c.frontier_id)
+            path = self.plan_to(checker, snapshot.position, c.position, c.yaw, c.frontier_id,
+                                lead=self.lead_point(snapshot))
             if path:
                 self._target_centroid = c.centroid
                 return path
@@ -449,7 +492,7 @@ class FrontierPlanner:
     def plan(self, snapshot: PlannerSnapshot) -> PlanResult:
         checker = self.bind(snapshot)
         self._check_reached(snapshot)
-        if self._still_good(snapshot, checker):
+        if self._still_good(snapshot, checker) or self._cannot_turn(snapshot, checker):
             return self.current
         return self._choose_new(snapshot, checker)
 
@@ -523,11 +566,10 @@ class GainPlanner(FrontierPlanner):
                                        self.collision_config().radius)
 
     def collision_config(self) -> CollisionConfig:
-        """``PolicyConfig.collision`` with the body radius grown by ``path_margin`` (tour mode)."""
-        c = self.config.collision
-        if not self.config.global_tour or self.config.path_margin <= 0:
-            return c
-        return dataclasses.replace(c, radius=c.radius + self.config.path_margin)
+        """As :meth:`FrontierPlanner.collision_config`; the greedy mode keeps the bare radius."""
+        if not self.config.global_tour:
+            return self.config.collision
+        return super().collision_config()
 
     def plan(self, snapshot: PlannerSnapshot) -> PlanResult:
         if self._sweep is not None:
@@ -537,11 +579,12 @@ class GainPlanner(FrontierPlanner):
             self._sweep = None
         checker = self.bind(snapshot)
         self._check_reached(snapshot)
+        keep = self._still_good(snapshot, checker)
+        if not keep and self._cannot_turn(snapshot, checker):
+            return self.current
         if self.config.global_tour:
-            if self._still_good(snapshot, checker):
-                return self.current
-            return self._choose_tour(snapshot, checker)
-        if not self._still_good(snapshot, checker):
+            return self.current if keep else self._choose_tour(snapshot, checker)
+        if not keep:
             return self._choose_new(snapshot, checker)
         factor = self.config.switch_factor
         cands = self.candidates(snapshot) if factor is not None else ()
@@ -681,7 +724,8 @@ class GainPlanner(FrontierPlanner):
                     break
                 tried += 1
                 fid = int(cands.frontier_id[i])
-                path = self.plan_to(checker, snapshot.position, cands.position[i], float(cands.yaw[i]), fid)
+                path = self.plan_to(checker, snapshot.position, cands.position[i], float(cands.yaw[i]), fid,
+                                    lead=self.lead_point(snapshot))
                 if not path:
                     last = path
                     continue
@@ -740,7 +784,8 @@ class GainPlanner(FrontierPlanner):
             if best is not None and best_score >= c.key:
                 break  # optimistic bound of every remaining candidate is below the best planned score
             tried += 1
-            path = self.plan_to(checker, snapshot.position, c.position, c.yaw, c.frontier_id)
+            path = self.plan_to(checker, snapshot.position, c.position, c.yaw, c.frontier_id,
+                                lead=self.lead_point(snapshot))
             if not path:
                 last = path
                 continue

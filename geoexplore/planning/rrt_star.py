@@ -136,8 +136,26 @@ def _ompl_log_level(ou, level):
         ou.setLogLevel(prev)
 
 
+def reachable_lead(checker: CollisionChecker, start, lead) -> np.ndarray | None:
+    """(3,) the point a path planned in flight starts its search from, or None.
+
+    ``lead`` (3,) when the straight motion from ``start`` (3,) to it is valid, else the half-way
+    point when that motion is (part of the drift the drone cannot avoid is still better planned
+    for), else None. Metres, world frame; ``checker`` must be bound.
+    """
+    start = np.asarray(start, dtype=np.float64).reshape(3)
+    lead = np.asarray(lead, dtype=np.float64).reshape(3)
+    if not np.isfinite(lead).all():
+        return None
+    for q in (lead, 0.5 * (start + lead)):
+        if checker.is_motion_valid(start, q):
+            return q
+    return None
+
+
 def plan_path(checker: CollisionChecker, start, goal, *, goal_yaw: float | None = None,
-              config: RRTStarConfig | None = None, seed: int = 1, frontier_id: int | None = None) -> Path | PlanFailure:
+              config: RRTStarConfig | None = None, seed: int = 1, frontier_id: int | None = None,
+              lead=None) -> Path | PlanFailure:
     """Plan a collision-free path from ``start`` to ``goal`` with OMPL's RRT* (checker must be bound).
 
     Parameters
@@ -153,6 +171,12 @@ def plan_path(checker: CollisionChecker, start, goal, *, goal_yaw: float | None 
         Seeds OMPL's RNG (a value > 0); same inputs and seed give the same path.
     frontier_id : int, optional
         Recorded in the returned path.
+    lead : (3,) float64, optional
+        Where a moving drone will be shortly (see ``PolicyConfig.motion_lead``), metres. When the
+        straight motion from ``start`` to it is valid, the path begins with that segment and RRT*
+        plans from ``lead``: a drone in flight cannot turn onto a path that starts where it is.
+        When that motion is not valid the half-way point is tried; ignored when neither is valid,
+        or when ``start`` is in collision.
 
     Returns
     -------
@@ -173,12 +197,16 @@ def plan_path(checker: CollisionChecker, start, goal, *, goal_yaw: float | None 
         return PlanFailure(f"goal {np.round(goal, 3).tolist()} is in collision or unknown space")
     prefix = [start]
     origin = start
+    info = {"start_escape": False, "lead": False}
     if not checker.is_state_valid(start):
         esc = checker.nearest_valid(start, cfg.start_escape_m) if cfg.start_escape_m > 0 else None
         if esc is None:
             return PlanFailure(f"start {np.round(start, 3).tolist()} is in collision and no free state is near")
-        origin = esc
-    info = {"start_escape": origin is not start}
+        origin, info["start_escape"] = esc, True
+    elif lead is not None:
+        q = reachable_lead(checker, start, lead)
+        if q is not None:
+            origin, info["lead"] = q, True
 
     def finish(W: np.ndarray, how: str) -> Path:
         W = np.vstack([prefix, W]) if origin is not start else W

@@ -64,6 +64,9 @@ class PlannerSnapshot:
     obstacles : (k, 3) float64
         World points whose voxels must be treated as obstacles even where the map says free
         (slam mode: well-observed SLAM landmarks, see ``ExploreConfig.landmark_obstacles``); may be empty.
+    velocity : (3,) float64
+        The drone's velocity in the world frame, m/s (the loop's: navdata's body velocity turned by
+        the heading, no ground truth). Zeros when unknown.
     """
 
     stamp: float
@@ -76,6 +79,7 @@ class PlannerSnapshot:
     tracking: TrackingStatus = TrackingStatus.OK
     map_version: int = 0
     obstacles: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    velocity: np.ndarray = field(default_factory=lambda: np.zeros(3))
 
     def __post_init__(self):
         object.__setattr__(self, "stamp", float(self.stamp))
@@ -83,6 +87,10 @@ class PlannerSnapshot:
         object.__setattr__(self, "points", _frozen(as_points(self.points, "points", allow_empty=True)))
         object.__setattr__(self, "obstacles", _frozen(as_points(self.obstacles, "obstacles", allow_empty=True)))
         object.__setattr__(self, "frontiers", tuple(self.frontiers))
+        v = np.asarray(self.velocity, dtype=np.float64)
+        if v.shape != (3,) or not np.isfinite(v).all():
+            raise PlanningError(f"velocity must be (3,) finite, got shape {v.shape}")
+        object.__setattr__(self, "velocity", _frozen(v))
         if not isinstance(self.omega, Cuboid):
             raise PlanningError(f"omega must be a Cuboid, got {type(self.omega).__name__}")
         if not isinstance(self.tracking, TrackingStatus):

@@ -193,6 +193,31 @@ def test_custom_planner_plugged_in_by_registry(room):
     assert rep.data["coverage"] > 0.02
 
 
+class Cruiser:
+    """Flies forward at a constant command and records what each snapshot says about its speed."""
+
+    name = "cruiser"
+
+    def __init__(self, drone_velocity):
+        self.drone_velocity = drone_velocity
+        self.seen = []
+
+    def plan(self, snapshot):
+        self.seen.append((snapshot.velocity.copy(), self.drone_velocity()))
+        return VelocityCommand(vx=0.6)
+
+
+def test_the_snapshot_carries_the_navdata_velocity_in_the_world_frame(room):
+    ex = Explorer(ExploreConfig(world="room", mode="oracle", max_time_s=3.0), world=room)
+    ex.planner = cruiser = Cruiser(lambda: ex.drone.velocity_world)
+    while ex.terminated is None:
+        ex.step()
+    assert len(cruiser.seen) > 20
+    for v_snap, v_true in cruiser.seen:  # oracle pose: navdata's body velocity turned by it is the truth
+        np.testing.assert_allclose(v_snap, v_true, atol=1e-3)  # navdata is in whole mm/s
+    assert max(np.linalg.norm(v) for v, _ in cruiser.seen) > 0.5
+
+
 class Hopeless:
     name = "hopeless"
 

@@ -107,6 +107,50 @@ def test_nearest_tries_the_next_frontier_when_the_first_is_unplannable(room_map)
     assert planner.checker.is_path_valid(r.waypoints)
 
 
+@pytest.mark.parametrize("policy", ["gain", "nearest"])
+def test_a_path_planned_in_flight_starts_with_the_motion_lead(open_room, policy):
+    fs = (frontier(1, [(5.0, 1.5, 1.0)]),)
+    v = np.array([0.0, 1.2, 0.0])  # flying +y while the goal lies +x
+    planner = make_planner(policy, CFG)
+    r = planner.plan(snap(open_room, frontiers=fs, velocity=v))
+    assert isinstance(r, Path) and r.info["lead"]
+    np.testing.assert_allclose(r.waypoints[0], START)
+    np.testing.assert_allclose(r.waypoints[1], START + CFG.motion_lead * v)
+    assert planner.checker.is_path_valid(r.waypoints)
+    slow = make_planner(policy, CFG).plan(snap(open_room, frontiers=fs, velocity=v / 6))  # 0.2 m/s
+    off = make_planner(policy, dataclasses.replace(CFG, motion_lead=0.0)).plan(snap(open_room, frontiers=fs,
+                                                                                      velocity=v))
+    for q in (slow, off):
+        assert isinstance(q, Path) and not q.info["lead"] and len(q.waypoints) == 2
+
+
+@pytest.mark.parametrize("policy", ["gain", "nearest"])
+def test_a_drone_too_fast_to_turn_keeps_its_valid_path(room_map, policy):
+    p = np.array([3.2, 3.0, 1.5])  # 0.65 m before the wall's face at x = 3.85
+    first = (frontier(1, [(3.2, 1.2, 1.5)]),)
+    later = (frontier(2, [(1.5, 5.0, 1.5)]),)  # the first target is gone: a new goal is due
+    fast = np.array([1.5, 0.0, 0.0])  # toward the wall: neither 0.6 m nor 0.3 m ahead is valid
+    planner = make_planner(policy, CFG)
+    path = planner.plan(snap(room_map, p, first))
+    assert isinstance(path, Path) and path.frontier_id == 1
+    assert planner.plan(snap(room_map, p, later, velocity=fast)) is path
+    new = make_planner(policy, CFG)
+    np.testing.assert_array_equal(new.plan(snap(room_map, p, first)).waypoints, path.waypoints)
+    r = new.plan(snap(room_map, p, later, velocity=fast / 5))  # slow enough to turn: the new goal
+    assert isinstance(r, Path) and r.frontier_id == 2
+
+
+def test_the_frontier_policies_plan_with_the_path_margin():
+    assert make_planner("nearest", CFG).collision_config().radius == pytest.approx(
+        CFG.collision.radius + CFG.path_margin)
+    assert make_planner("gain", GREEDY).collision_config().radius == CFG.collision.radius  # the first release's
+    for bad in ({"motion_lead": -0.1}, {"lead_min_speed": float("nan")}, {"path_margin": float("inf")}):
+        with pytest.raises(PlanningError, match=next(iter(bad))):
+            PolicyConfig(**bad)
+    with pytest.raises(PlanningError, match="velocity"):
+        snap(scanned_map(room_boxes(), [(1.5, 1.5, 1.0)], n_rays=200), velocity=(np.nan, 0, 0))
+
+
 def test_gain_weighs_gain_against_time(open_room):
     near_small = frontier(1, [(2.5, 1.5, 1.0)], gains=[5])
     far_big = frontier(2, [(6.5, 6.5, 1.0)], gains=[400])

@@ -92,6 +92,36 @@ def test_start_inside_inflated_obstacle_escapes(checker):
     assert checker.is_path_valid(path.waypoints[1:])
 
 
+def test_a_valid_lead_is_the_first_leg_and_rrt_plans_from_it(checker):
+    lead = START + np.array([0.0, 0.6, 0.0])  # the drone flies +y at 1.5 m/s: where it is 0.4 s on
+    path = plan_path(checker, START, GOAL, config=EXACT, seed=3, lead=lead)
+    assert_valid_path(checker, path, START, GOAL, EXACT.goal_tolerance)
+    assert path.info["lead"] and not path.info["start_escape"]
+    np.testing.assert_allclose(path.waypoints[1], lead)
+    without = plan_path(checker, lead, GOAL, config=EXACT, seed=3)
+    np.testing.assert_array_equal(path.waypoints[1:], without.waypoints)  # RRT* ran from the lead
+
+
+def test_a_lead_too_near_an_obstacle_falls_back_to_the_half_way_point(checker):
+    a, lead = np.array([3.0, 3.0, 1.5]), np.array([3.7, 3.0, 1.5])  # the wall's face is at x = 3.85
+    assert not checker.is_motion_valid(a, lead) and checker.is_motion_valid(a, (a + lead) / 2)
+    path = plan_path(checker, a, (1.5, 3.0, 1.5), config=EXACT, seed=2, lead=lead)
+    assert path.info["lead"]
+    np.testing.assert_allclose(path.waypoints[1], (a + lead) / 2)
+    assert checker.is_path_valid(path.waypoints)
+
+
+def test_a_lead_through_an_obstacle_is_ignored(checker):
+    a = np.array([3.4, 3.0, 1.5])
+    lead = np.array([4.3, 3.0, 1.5])  # across the wall at x = 4
+    assert checker.is_state_valid(a) and not checker.is_motion_valid(a, lead)
+    path = plan_path(checker, a, (1.5, 3.0, 1.5), config=EXACT, seed=2, lead=lead)
+    assert path and not path.info["lead"]
+    assert len(path.waypoints) == 2 and path.info["method"] == "straight"
+    nan = plan_path(checker, a, (1.5, 3.0, 1.5), config=EXACT, seed=2, lead=(np.nan, 0.0, 0.0))
+    assert nan and not nan.info["lead"]
+
+
 @settings(max_examples=12, deadline=None)
 @given(st.tuples(st.floats(0.4, 7.6), st.floats(0.4, 7.6), st.floats(0.4, 3.6)),
        st.tuples(st.floats(0.4, 7.6), st.floats(0.4, 7.6), st.floats(0.4, 3.6)),
