@@ -99,6 +99,12 @@ class FollowerConfig:
         Face the headings of the path's ``look`` schedule (when it has one) instead of the direction
         of travel, until the turn to the goal's yaw: the camera sees unexplored space on the way.
         Only without SLAM: monocular SLAM wants the camera along the motion.
+    reverse_speed : float or None
+        Speed into a vertex where the path turns back (by more than 90°), m/s. None: the usual
+        corner speed ``max(0.3, cruise_speed (0.5 + 0.5 cos turn))``. With its velocity lag the
+        drone carries about ``speed * tau`` past a vertex, all of it across a reversing path; a
+        path planned in flight often reverses at its motion lead (``PolicyConfig.motion_lead``).
+        ``without_slam`` sets 0.15 (5 cm with the simulator's 0.3 s lag).
     """
 
     v_max: float = 1.5
@@ -124,6 +130,7 @@ class FollowerConfig:
     early_goal_yaw: bool = False
     yaw_lead_s: float = 0.5
     look_along: bool = False
+    reverse_speed: float | None = None
 
     @classmethod
     def without_slam(cls, drone=None, **overrides) -> FollowerConfig:
@@ -132,8 +139,9 @@ class FollowerConfig:
         The drone's own limits replace the SLAM-protecting ones: yaw rate up to the drone's
         ``max_yaw_rate`` at any speed (also in place), cruise at its ``max_speed``, commands that
         change as fast as its ``max_accel`` (at 1.5 m/s the default 2 m/s² carried the drone
-        0.3 m off a new path into the room's pillar), no slowing down to turn, and the turn to
-        the goal's yaw starts in flight (``early_goal_yaw``).
+        0.3 m off a new path into the room's pillar), no slowing down to turn, the turn to the
+        goal's yaw started in flight (``early_goal_yaw``), and a near stop where the path turns
+        back (``reverse_speed`` 0.15 m/s).
 
         Parameters
         ----------
@@ -150,7 +158,7 @@ class FollowerConfig:
         kw = {"yaw_rate_max": w, "yaw_rate_hover": w, "v_max": v, "cruise_speed": v,
               "vz_max": float(drone.max_vertical_speed),
               "a_max": float(drone.max_accel), "turn_speed_floor": 1.0,
-              "early_goal_yaw": True}
+              "early_goal_yaw": True, "reverse_speed": 0.15}
         kw.update(overrides)
         return cls(**kw)
 
@@ -172,6 +180,8 @@ class FollowerConfig:
             raise PlanningError(f"turn_speed_floor must be in (0, 1], got {self.turn_speed_floor}")
         if not (self.yaw_rate_hover >= 0 and self.yaw_per_speed >= 0 and self.yaw_lead_s >= 0):
             raise PlanningError("yaw_rate_hover, yaw_per_speed and yaw_lead_s must be >= 0")
+        if self.reverse_speed is not None and not self.reverse_speed > 0:
+            raise PlanningError(f"FollowerConfig.reverse_speed must be > 0 or None, got {self.reverse_speed}")
 
 
 class FollowerMode(enum.Enum):
@@ -327,7 +337,10 @@ class PathFollower:
             a, b = W[iv] - W[iv - 1], W[iv + 1] - W[iv]
             cos_turn = float(a @ b / max(np.linalg.norm(a) * np.linalg.norm(b), 1e-12))
             if np.linalg.norm(W[iv] - p) < 2.0 * cfg.lookahead:
-                speed = min(speed, max(0.3, cfg.cruise_speed * (0.5 + 0.5 * cos_turn)))
+                if cos_turn < 0 and cfg.reverse_speed is not None:
+                    speed = min(speed, cfg.reverse_speed)
+                else:
+                    speed = min(speed, max(0.3, cfg.cruise_speed * (0.5 + 0.5 * cos_turn)))
         # desired heading: along travel, the goal's yaw near the end
         goal_yaw = float(self.path.yaws[-1])
         if cfg.early_goal_yaw and not self._goal_yaw_on:

@@ -169,9 +169,10 @@ class PolicyConfig:
     motion_lead : float
         Seconds. A path planned while the drone moves faster than ``lead_min_speed`` begins with
         the straight segment to where the drone will be this long on at its current velocity
-        (``PlannerSnapshot.velocity``), when that segment is valid, and RRT* plans from there
-        (``plan_path(lead=...)``): with its velocity lag and acceleration limit the drone drifts
-        0.3-0.6 m before it turns onto a path that starts where it is. 0 turns it off.
+        (``PlannerSnapshot.velocity``), or half of it, when that segment is valid, and RRT* plans
+        from there (``plan_path(lead=...)``): with its velocity lag and acceleration limit the
+        drone drifts 0.3-0.6 m before it turns onto a path that starts where it is. When neither
+        is valid and the current path ahead still is, that path is kept. 0 turns it off.
     lead_min_speed : float
         Below this speed, m/s, paths start at the drone.
     opening_sweep : bool
@@ -478,10 +479,10 @@ class FrontierPlanner:
         """First candidate RRT* reaches (in rank order), trying at most ``max_candidates``."""
         tried = 0
         last = None
+        lead = self.lead_point(snapshot)
         for c in ranked[: self.config.max_candidates]:
             tried += 1
-            path = self.plan_to(checker, snapshot.position, c.position, c.yaw, c.frontier_id,
-                                lead=self.lead_point(snapshot))
+            path = self.plan_to(checker, snapshot.position, c.position, c.yaw, c.frontier_id, lead=lead)
             if path:
                 self._target_centroid = c.centroid
                 return path
@@ -718,6 +719,7 @@ class GainPlanner(FrontierPlanner):
         gain = cands.gain
         sizes = {int(f.id): f.size for f in snapshot.frontiers}
         tried, last = 0, None
+        lead = self.lead_point(snapshot)
         for k, rows in enumerate(clusters):
             for i in rows[:2]:
                 if tried >= self.config.max_candidates:
@@ -725,7 +727,7 @@ class GainPlanner(FrontierPlanner):
                 tried += 1
                 fid = int(cands.frontier_id[i])
                 path = self.plan_to(checker, snapshot.position, cands.position[i], float(cands.yaw[i]), fid,
-                                    lead=self.lead_point(snapshot))
+                                    lead=lead)
                 if not path:
                     last = path
                     continue
@@ -780,12 +782,12 @@ class GainPlanner(FrontierPlanner):
                               "score": float(c.gain / self._time_cost(snapshot, result.length, c.yaw))})
             return result
         best, best_score, tried, last = None, -np.inf, 0, None
+        lead = self.lead_point(snapshot)
         for c in ranked[: self.config.max_candidates]:
             if best is not None and best_score >= c.key:
                 break  # optimistic bound of every remaining candidate is below the best planned score
             tried += 1
-            path = self.plan_to(checker, snapshot.position, c.position, c.yaw, c.frontier_id,
-                                lead=self.lead_point(snapshot))
+            path = self.plan_to(checker, snapshot.position, c.position, c.yaw, c.frontier_id, lead=lead)
             if not path:
                 last = path
                 continue

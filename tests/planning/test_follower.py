@@ -157,6 +157,42 @@ def test_without_slam_takes_the_drone_limits_and_slam_keeps_its_own():
         FollowerConfig(turn_speed_floor=0.0)
 
 
+def _drone_log(cfg, W, v0):
+    """Fly ``W`` (offsets from where the drone is once at ``v0``) with the simulator's drone (first-order
+    lag, acceleration limit); (n, 3) positions relative to that start."""
+    from geoexplore.messages import VelocityCommand
+    from geoexplore.sim.drone import Drone, DroneState
+
+    drone = Drone()
+    drone.set_pose(pose(W[0], float(np.arctan2(v0[1], v0[0]))), DroneState.FLYING)
+    f = PathFollower(cfg)
+    for _ in range(30):  # get up to speed along v0 first
+        yaw = drone.yaw
+        c, s = np.cos(yaw), np.sin(yaw)
+        drone.step(VelocityCommand(vx=c * v0[0] + s * v0[1], vy=-s * v0[0] + c * v0[1]), DT)
+    p0 = drone.position
+    f.set_path(Path(p0 + W, np.zeros(len(W))))
+    out = []
+    for k in range(200):
+        drone.step(f.command(k * DT, drone.T_world_body), DT)
+        out.append(drone.position - p0)
+        if f.done:
+            break
+    return np.array(out)
+
+
+def test_without_slam_nearly_stops_where_the_path_turns_back():
+    # a path planned in flight: on 0.6 m to the motion lead, then back the other way
+    W = np.array([[0.0, 0.0, 0.0], [0.6, 0.0, 0.0], [-2.0, 0.3, 0.0]])
+    fast = FollowerConfig.without_slam()
+    assert fast.reverse_speed == 0.15 and FollowerConfig().reverse_speed is None
+    old = FollowerConfig.without_slam(reverse_speed=None)
+    x_new, x_old = (_drone_log(c, W, np.array([1.5, 0.0, 0.0]))[:, 0].max() for c in (fast, old))
+    assert x_new < x_old - 0.03  # it comes less far toward the reversing vertex (0.49 against 0.54 m)
+    with pytest.raises(PlanningError, match="reverse_speed"):
+        FollowerConfig(reverse_speed=0.0)
+
+
 def _time_to_goal(cfg, yaw0, goal_yaw):
     f = PathFollower(cfg)
     W = np.array([[0, 0, 1.0], [5, 0, 1.0]])
