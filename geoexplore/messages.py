@@ -73,6 +73,11 @@ class Navdata:
     yaw: float
     state: DroneState
 
+    @property
+    def velocity_body(self) -> np.ndarray:
+        """(3,) float64 body-frame velocity in m/s (the reported mm/s over 1000)."""
+        return np.array([self.vx_mm_s, self.vy_mm_s, self.vz_mm_s], dtype=np.float64) / 1000.0
+
 
 @dataclass(frozen=True)
 class PoseStamped:

@@ -355,7 +355,7 @@ class Explorer:
         # the loop's sensors: navdata, the bumper (/colliding) and the camera image
         nav = self.drone.navdata()
         p_dr = self.dead_reckoning.update(nav)
-        self._v_body = np.array([nav.vx_mm_s, nav.vy_mm_s, nav.vz_mm_s], dtype=np.float64) / 1000.0
+        self._v_body = nav.velocity_body
         colliding = self.drone.colliding
 
         # --- perception

@@ -62,8 +62,7 @@ class DeadReckoning:
 
     def world_velocity(self, nav: Navdata) -> np.ndarray:
         """(3,) world velocity in m/s: R_z(yaw) · (vx, vy, vz) / 1000."""
-        v_body = np.array([nav.vx_mm_s, nav.vy_mm_s, nav.vz_mm_s], dtype=np.float64) / 1000.0
-        return _rz(nav.yaw + self.yaw_offset) @ v_body
+        return _rz(nav.yaw + self.yaw_offset) @ nav.velocity_body
 
     def update(self, nav: Navdata) -> np.ndarray:
         """Integrate one navdata sample; returns the (3,) world position at ``nav.stamp``."""

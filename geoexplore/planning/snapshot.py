@@ -89,7 +89,7 @@ class PlannerSnapshot:
         object.__setattr__(self, "frontiers", tuple(self.frontiers))
         v = np.asarray(self.velocity, dtype=np.float64)
         if v.shape != (3,) or not np.isfinite(v).all():
-            raise PlanningError(f"velocity must be (3,) finite, got shape {v.shape}")
+            raise PlanningError(f"velocity must be (3,) finite m/s, got {np.round(v, 3).tolist()}")
         object.__setattr__(self, "velocity", _frozen(v))
         if not isinstance(self.omega, Cuboid):
             raise PlanningError(f"omega must be a Cuboid, got {type(self.omega).__name__}")
