@@ -37,6 +37,12 @@ class VelocityCommand:
         """(4,) float64: vx, vy, vz, yaw_rate."""
         return np.array([self.vx, self.vy, self.vz, self.yaw_rate], dtype=np.float64)
 
+    def linear_world(self, yaw: float) -> np.ndarray:
+        """(3,) float64 the linear velocity in the world frame of a drone heading ``yaw`` rad, m/s
+        (turned about z only: the drone levels itself)."""
+        c, s = np.cos(yaw), np.sin(yaw)
+        return np.array([c * self.vx - s * self.vy, s * self.vx + c * self.vy, self.vz], dtype=np.float64)
+
 
 class DroneState(enum.Enum):
     """AR.Drone-style flight states."""

@@ -189,6 +189,7 @@ class Explorer:
         self._recovering = False  # a back-off or retrace ran since the last replan
         self._last_points = np.zeros((0, 3))
         self._v_body = np.zeros(3)  # navdata body velocity of the current step, m/s
+        self._cmd_world = np.zeros(3)  # the last step's linear command in the estimate's frame, m/s
         self._hit_scans: dict = {}  # slam mode: packed voxel key -> keyframe scans whose points hit it
         self._landmarks: list = []  # voxel centres that stay obstacles for the planner
         self._est = start.copy() if self.slam is None else None
@@ -376,7 +377,7 @@ class Explorer:
         # --- planning on events, then control
         from geoexplore.messages import VelocityCommand
         from geoexplore.planning.follower import FollowerMode
-        from geoexplore.planning.snapshot import TrackingStatus
+        from geoexplore.planning.snapshot import TrackingStatus, yaw_of
 
         status = {"ok": TrackingStatus.OK, "lost": TrackingStatus.LOST}.get(tracking, TrackingStatus.NOT_INITIALIZED)
         if self.phase == "takeoff":
@@ -409,6 +410,7 @@ class Explorer:
                 cmd = self._look_around()
             if not isinstance(cmd, VelocityCommand):
                 raise ExploreError(f"planner command must be a VelocityCommand, got {type(cmd).__name__}")
+        self._cmd_world = cmd.linear_world(yaw_of(T_ctrl))
 
         # --- fly
         self.drone.step(cmd, dt)
@@ -549,7 +551,8 @@ class Explorer:
         return PlannerSnapshot(t, T_world_body, self.map.snapshot(), self.omega, frontiers=frontiers,
                                points=self._last_points, colliding=bool(colliding), tracking=tracking,
                                obstacles=self._landmark_points(),
-                               map_version=self.map.scan_count, velocity=velocity)
+                               map_version=self.map.scan_count, velocity=velocity,
+                               commanded_velocity=self._cmd_world)
 
     def _landmark_points(self) -> np.ndarray:
         """(k, 3) centres of the landmark voxels (slam mode), world frame, metres."""

@@ -393,24 +393,29 @@ class CollisionChecker:
                 return True
         return False
 
-    def _hits_occupied(self, p: np.ndarray) -> bool:
-        """fcl: does the body sphere at ``p`` (3,) touch an occupied voxel?"""
-        r = self.config.radius
-        self._body.setTranslation(p)
-        return self._collides(self._body, p - r, p + r)
+    def _hits_occupied(self, p: np.ndarray, radius: float | None = None) -> bool:
+        """fcl: does the body sphere (of ``radius``, default the configured one) at ``p`` (3,)
+        touch an occupied voxel?"""
+        if radius is None:
+            r, body = self.config.radius, self._body
+            body.setTranslation(p)
+        else:
+            r, body = radius, self._fcl.CollisionObject(self._fcl.Sphere(radius), self._fcl.Transform(p))
+        return self._collides(body, p - r, p + r)
 
-    def _sweep_hits_occupied(self, a: np.ndarray, b: np.ndarray) -> bool:
-        """fcl: does the body swept from ``a`` to ``b`` (a capsule) touch an occupied voxel?"""
+    def _sweep_hits_occupied(self, a: np.ndarray, b: np.ndarray, radius: float | None = None) -> bool:
+        """fcl: does the body (of ``radius``, default the configured one) swept from ``a`` to ``b``
+        (a capsule) touch an occupied voxel?"""
         d = b - a
         L = float(np.sqrt(d @ d))
         if L < 1e-9:
-            return self._hits_occupied(a)
+            return self._hits_occupied(a, radius)
+        r = self.config.radius if radius is None else radius
         z = d / L
         helper = np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
         x = np.cross(helper, z)
         x /= np.sqrt(x @ x)
         R = np.stack([x, np.cross(z, x), z], axis=1)  # capsule axis (local z) along the motion
-        r = self.config.radius
         cap = self._fcl.CollisionObject(self._fcl.Capsule(r, L), self._fcl.Transform(R, 0.5 * (a + b)))
         return self._collides(cap, np.minimum(a, b) - r, np.maximum(a, b) + r)
 
@@ -465,6 +470,21 @@ class CollisionChecker:
         """True when every segment of ``waypoints`` (k, 3) is a valid motion."""
         W = as_points(waypoints, "waypoints")
         return all(self.is_motion_valid(a, b) for a, b in zip(W[:-1], W[1:]))
+
+    def is_path_clear(self, waypoints, radius: float) -> bool:
+        """True when a body of ``radius`` metres (at most the configured one) swept along
+        ``waypoints`` (k, 3) stays inside Ω and touches no occupied voxel.
+
+        fcl alone, without the unknown-space rule: for a path the drone is already flying and
+        cannot turn off, where the configured radius may hold a comfort margin on top of the body.
+        """
+        self._require_bound()
+        W = as_points(waypoints, "waypoints")
+        if not 0 < radius <= self.config.radius:
+            raise PlanningError(f"radius must be in (0, {self.config.radius}], got {radius}")
+        if not self.omega.contains(W, margin=radius).all():  # Ω is convex: the segments stay in too
+            return False
+        return not any(self._sweep_hits_occupied(a, b, radius) for a, b in zip(W[:-1], W[1:]))
 
     def nearest_valid(self, p, max_distance: float = 0.6) -> np.ndarray | None:
         """A valid state near ``p`` (3,) within ``max_distance`` (nearest first, deterministic), or None.

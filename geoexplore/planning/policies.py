@@ -172,7 +172,8 @@ class PolicyConfig:
         (``PlannerSnapshot.velocity``), or half of it, when that segment is valid, and RRT* plans
         from there (``plan_path(lead=...)``): with its velocity lag and acceleration limit the
         drone drifts 0.3-0.6 m before it turns onto a path that starts where it is. When neither
-        is valid and the current path ahead still is, that path is kept. 0 turns it off.
+        is valid and the current path ahead still is (with ``path_margin``, or failing that with the
+        bare body radius), that path is kept. 0 turns it off.
     lead_min_speed : float
         Below this speed, m/s, paths start at the drone.
     opening_sweep : bool
@@ -357,9 +358,17 @@ class FrontierPlanner:
 
     def lead_point(self, snapshot: PlannerSnapshot) -> np.ndarray | None:
         """(3,) where the drone will be ``motion_lead`` seconds on, metres; None when it is slower
-        than ``lead_min_speed`` or the lead is off."""
+        than ``lead_min_speed`` or the lead is off.
+
+        The velocity is the larger of the measured and the commanded one: a drone speeding up
+        lags its command by its velocity lag, and the distance it carries past a new path's start
+        is set by the speed it is heading for (it measured 0.55 m/s under a 1.5 m/s command and
+        reached 1.1 m/s 0.2 m on, beside a pillar).
+        """
         cfg = self.config
-        v = snapshot.velocity
+        v, u = snapshot.velocity, snapshot.commanded_velocity
+        if float(np.linalg.norm(u)) > float(np.linalg.norm(v)):
+            v = u
         if cfg.motion_lead <= 0 or float(np.linalg.norm(v)) <= cfg.lead_min_speed:
             return None
         return snapshot.position + cfg.motion_lead * v
@@ -416,8 +425,9 @@ class FrontierPlanner:
     def _cannot_turn(self, snapshot: PlannerSnapshot, checker: CollisionChecker) -> bool:
         """True when the drone flies too fast to turn onto a new path here: no motion lead is
         valid (:func:`~geoexplore.planning.rrt_star.reachable_lead`), while the current path ahead
-        still is. It then keeps that path (whose frontier may be gone) instead of a new one that
-        starts with a turn its momentum would carry it wide of."""
+        still is, with the path margin or at least with the bare body radius. It then keeps that
+        path (whose frontier may be gone) instead of a new one that starts with a turn its momentum
+        would carry it wide of."""
         lead = self.lead_point(snapshot)
         if lead is None or self.current is None or snapshot.colliding:
             return False
@@ -426,7 +436,11 @@ class FrontierPlanner:
         if reachable_lead(checker, snapshot.position, lead) is not None:
             return False
         rest = self._remaining(snapshot.position)
-        return rest is not None and checker.is_path_valid(rest)
+        if rest is None:
+            return False
+        # the margin is for the map's thin, half-seen things; a turn at speed flies wider than it
+        bare = self.config.collision.radius
+        return checker.is_path_valid(rest) or (bare < checker.config.radius and checker.is_path_clear(rest, bare))
 
     def _note_visit(self, p):
         r = 3 * self.config.goal_reached

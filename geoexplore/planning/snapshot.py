@@ -67,6 +67,10 @@ class PlannerSnapshot:
     velocity : (3,) float64
         The drone's velocity in the world frame, m/s (the loop's: navdata's body velocity turned by
         the heading, no ground truth). Zeros when unknown.
+    commanded_velocity : (3,) float64
+        The last velocity the loop commanded, world frame, m/s (the follower's, after its limits).
+        While the drone speeds up it lags this command, so where it will be is set by the command
+        more than by ``velocity``. Zeros when unknown.
     """
 
     stamp: float
@@ -80,6 +84,7 @@ class PlannerSnapshot:
     map_version: int = 0
     obstacles: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
     velocity: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    commanded_velocity: np.ndarray = field(default_factory=lambda: np.zeros(3))
 
     def __post_init__(self):
         object.__setattr__(self, "stamp", float(self.stamp))
@@ -87,10 +92,11 @@ class PlannerSnapshot:
         object.__setattr__(self, "points", _frozen(as_points(self.points, "points", allow_empty=True)))
         object.__setattr__(self, "obstacles", _frozen(as_points(self.obstacles, "obstacles", allow_empty=True)))
         object.__setattr__(self, "frontiers", tuple(self.frontiers))
-        v = np.asarray(self.velocity, dtype=np.float64)
-        if v.shape != (3,) or not np.isfinite(v).all():
-            raise PlanningError(f"velocity must be (3,) finite m/s, got {np.round(v, 3).tolist()}")
-        object.__setattr__(self, "velocity", _frozen(v))
+        for name in ("velocity", "commanded_velocity"):
+            v = np.asarray(getattr(self, name), dtype=np.float64)
+            if v.shape != (3,) or not np.isfinite(v).all():
+                raise PlanningError(f"{name} must be (3,) finite m/s, got {np.round(v, 3).tolist()}")
+            object.__setattr__(self, name, _frozen(v))
         if not isinstance(self.omega, Cuboid):
             raise PlanningError(f"omega must be a Cuboid, got {type(self.omega).__name__}")
         if not isinstance(self.tracking, TrackingStatus):

@@ -194,28 +194,35 @@ def test_custom_planner_plugged_in_by_registry(room):
 
 
 class Cruiser:
-    """Flies forward at a constant command and records what each snapshot says about its speed."""
+    """Flies forward and sideways at a constant command and records what each snapshot says about
+    the drone's speed, beside the true velocity and heading."""
 
     name = "cruiser"
+    command = VelocityCommand(vx=0.6, vy=0.2)
 
-    def __init__(self, drone_velocity):
-        self.drone_velocity = drone_velocity
+    def __init__(self, drone):
+        self.drone = drone
         self.seen = []
 
     def plan(self, snapshot):
-        self.seen.append((snapshot.velocity.copy(), self.drone_velocity()))
-        return VelocityCommand(vx=0.6)
+        self.seen.append((snapshot.velocity.copy(), snapshot.commanded_velocity.copy(),
+                          self.drone.velocity_world, self.drone.yaw))
+        return self.command
 
 
-def test_the_snapshot_carries_the_navdata_velocity_in_the_world_frame(room):
+def test_the_snapshot_carries_the_navdata_velocity_and_the_last_command_in_the_world_frame(room):
     ex = Explorer(ExploreConfig(world="room", mode="oracle", max_time_s=3.0), world=room)
-    ex.planner = cruiser = Cruiser(lambda: ex.drone.velocity_world)
+    ex.planner = cruiser = Cruiser(ex.drone)
     while ex.terminated is None:
         ex.step()
     assert len(cruiser.seen) > 20
-    for v_snap, v_true in cruiser.seen:  # oracle pose: navdata's body velocity turned by it is the truth
+    for v_snap, _, v_true, _ in cruiser.seen:  # oracle pose: navdata's body velocity turned by it is the truth
         np.testing.assert_allclose(v_snap, v_true, atol=1e-3)  # navdata is in whole mm/s
-    assert max(np.linalg.norm(v) for v, _ in cruiser.seen) > 0.5
+    for _, u, _, yaw in cruiser.seen[1:]:  # the step before each plan flew the cruiser's command
+        c, s = np.cos(yaw), np.sin(yaw)
+        np.testing.assert_allclose(u, [0.6 * c - 0.2 * s, 0.6 * s + 0.2 * c, 0.0], atol=1e-9)
+    speeds = [np.linalg.norm(v) for v, *_ in cruiser.seen]
+    assert max(speeds) > 0.5 and speeds[1] < 0.5  # the drone lags its command as it speeds up
 
 
 class Hopeless:

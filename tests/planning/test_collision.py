@@ -63,6 +63,20 @@ def test_motion_through_a_voxel_is_invalid_and_around_it_valid():
     assert not c.is_motion_valid((2.05, 1.0, 2.05), (2.05, 3.0, 2.05))
 
 
+def test_a_path_clear_at_the_bare_radius_but_not_with_the_margin():
+    m = one_voxel_map()  # the voxel spans [2.0, 2.1]^3
+    wide = CollisionChecker(ROOM, CollisionConfig(radius=R + 0.1)).update(m, (1.0, 1.0, 1.0))
+    past = [(1.0, 2.05, 2.4), (3.0, 2.05, 2.4)]  # 0.3 m above the voxel's top face
+    assert not wide.is_path_valid(past)
+    assert wide.is_path_clear(past, R) and not wide.is_path_clear(past, 0.31)
+    assert not wide.is_path_clear([(1.0, 2.05, 2.05), (3.0, 2.05, 2.05)], R)  # through it
+    assert not wide.is_path_clear([(2.05, 2.05, 2.3), (2.05, 2.05, 2.3)], R)  # a point at 0.2 m
+    assert not wide.is_path_clear([(1.0, 1.0, 1.0), (1.0, 1.0, 3.9)], R)  # out of Ω at the top
+    for bad in (0.0, R + 0.2):
+        with pytest.raises(PlanningError, match="radius"):
+            wide.is_path_clear(past, bad)
+
+
 def test_unknown_space_rule():
     m = one_voxel_map()  # known free only along the ray from (1,1,1) to the voxel
     drone = np.array([1.0, 1.0, 1.0])
@@ -133,6 +147,20 @@ def test_a_valid_motion_has_only_valid_states(room_map, safe_checker, p, q):
         if c.are_states_valid(S).all():
             d = room_map.distance_to_obstacle(np.linspace(p, q, 20 * len(S)), max_distance=1.0)
             assert d.min() <= R + 1e-3
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.tuples(st.floats(0.3, 7.7), st.floats(0.3, 7.7), st.floats(0.3, 3.7)),
+       st.tuples(st.floats(0.3, 7.7), st.floats(0.3, 7.7), st.floats(0.3, 3.7)), st.floats(0.05, 1.0))
+def test_a_valid_path_is_clear_for_any_smaller_body(room_map, safe_checker, p, q, shrink):
+    c = safe_checker
+    r = R * shrink
+    if c.is_path_valid([p, q]):
+        assert c.is_path_clear([p, q], r)
+    if c.is_path_clear([p, q], r):  # clear for a body is clear for a smaller one, and fcl is exact
+        assert c.is_path_clear([p, q], 0.5 * r)
+        d = room_map.distance_to_obstacle(np.linspace(p, q, 200), unknown_is_obstacle=False, max_distance=1.0)
+        assert d.min() > r - 0.01
 
 
 def test_incremental_update_equals_a_fresh_checker():

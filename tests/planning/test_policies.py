@@ -125,6 +125,21 @@ def test_a_path_planned_in_flight_starts_with_the_motion_lead(open_room, policy)
 
 
 @pytest.mark.parametrize("policy", ["gain", "nearest"])
+def test_a_drone_speeding_up_leads_by_its_command(open_room, policy):
+    fs = (frontier(1, [(5.0, 1.5, 1.0)]),)
+    measured, commanded = np.array([0.0, 0.2, 0.0]), np.array([0.0, 1.2, 0.0])  # still far below its command
+    r = make_planner(policy, CFG).plan(snap(open_room, frontiers=fs, velocity=measured,
+                                            commanded_velocity=commanded))
+    assert isinstance(r, Path) and r.info["lead"]
+    np.testing.assert_allclose(r.waypoints[1], START + CFG.motion_lead * commanded)
+    # slowing down: the drone still moves at what it measures, and that leads
+    q = make_planner(policy, CFG).plan(snap(open_room, frontiers=fs, velocity=commanded,
+                                            commanded_velocity=measured))
+    assert isinstance(q, Path)
+    np.testing.assert_allclose(q.waypoints[1], START + CFG.motion_lead * commanded)
+
+
+@pytest.mark.parametrize("policy", ["gain", "nearest"])
 def test_a_drone_too_fast_to_turn_keeps_its_valid_path(room_map, policy):
     p = np.array([3.2, 3.0, 1.5])  # 0.65 m before the wall's face at x = 3.85
     first = (frontier(1, [(3.2, 1.2, 1.5)]),)
@@ -140,6 +155,21 @@ def test_a_drone_too_fast_to_turn_keeps_its_valid_path(room_map, policy):
     assert isinstance(r, Path) and r.frontier_id == 2
 
 
+@pytest.mark.parametrize("policy", ["gain", "nearest"])
+def test_a_drone_too_fast_to_turn_keeps_a_path_clear_by_its_bare_radius(room_map, policy):
+    p = np.array([3.2, 3.0, 1.5])
+    fast = np.array([1.5, 0.0, 0.0])  # toward the wall: no lead is valid
+    later = (frontier(2, [(1.5, 5.0, 1.5)]),)  # the first target is gone
+    for beside, kept in ((3.55, True), (3.35, False)):  # a voxel 0.30 / 0.10 m beside the path
+        planner = make_planner(policy, CFG)
+        path = planner.plan(snap(room_map, p, (frontier(1, [(3.2, 1.2, 1.5)]),)))
+        np.testing.assert_allclose(path.waypoints[:, 0], 3.2)  # straight down -y
+        seen = (beside, 2.05, 1.55)  # a new obstacle voxel, within the 0.1 m margin of the path
+        r = planner.plan(snap(room_map, p, later, velocity=fast, obstacles=[seen]))
+        assert planner.checker.is_path_clear(path.waypoints, CFG.collision.radius) is kept
+        assert (r is path) is kept
+
+
 def test_the_frontier_policies_plan_with_the_path_margin():
     assert make_planner("nearest", CFG).collision_config().radius == pytest.approx(
         CFG.collision.radius + CFG.path_margin)
@@ -147,8 +177,11 @@ def test_the_frontier_policies_plan_with_the_path_margin():
     for bad in ({"motion_lead": -0.1}, {"lead_min_speed": float("nan")}, {"path_margin": float("inf")}):
         with pytest.raises(PlanningError, match=next(iter(bad))):
             PolicyConfig(**bad)
-    with pytest.raises(PlanningError, match="velocity"):
-        snap(scanned_map(room_boxes(), [(1.5, 1.5, 1.0)], n_rays=200), velocity=(np.nan, 0, 0))
+    m = scanned_map(room_boxes(), [(1.5, 1.5, 1.0)], n_rays=200)
+    with pytest.raises(PlanningError, match="^velocity"):
+        snap(m, velocity=(np.nan, 0, 0))
+    with pytest.raises(PlanningError, match="^commanded_velocity"):
+        snap(m, commanded_velocity=(0.0, 1.0))
 
 
 def test_gain_weighs_gain_against_time(open_room):
