@@ -145,7 +145,7 @@ class Explorer:
                 # a leg takes about max(distance / v, |yaw change| / yaw rate) (FUEL's model)
                 pc_kw.update(v_max=fol.cruise_speed, yaw_rate_max=fol.yaw_rate_max,
                              travel_heading=cfg.oracle_travel_heading, look_along=fol.look_along,
-                             opening_sweep=cfg.oracle_opening_sweep, vz_max=fol.vz_max)
+                             opening_sweep=cfg.oracle_opening_sweep, vz_max=fol.vz_max, rollout=fol)
             pc = cfg.policy_config or PolicyConfig(seed=cfg.seed + 1, rrt=RRTStarConfig(time_budget_s=None), **pc_kw)
             planner = make_planner(cfg.policy, pc)
         elif not isinstance(planner, Planner):

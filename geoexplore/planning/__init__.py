@@ -13,7 +13,8 @@ _EXPORTS = {
     "Planner": "policies", "PolicyConfig": "policies", "make_planner": "policies",
     "register_planner": "policies", "available_planners": "policies", "FrontierPlanner": "policies",
     "GainPlanner": "policies", "NearestPlanner": "policies", "RandomWalkPlanner": "policies",
-    "PathFollower": "follower", "FollowerConfig": "follower", "FollowerMode": "follower",
+    "PathFollower": "follower", "FollowerConfig": "follower", "FollowerMode": "follower", "DroneResponse": "follower",
+    "rollout": "follower",
     "RewardTracker": "reward", "RewardConfig": "reward", "step_reward": "reward",
 }
 

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import enum
 import logging
+import math
 from collections import deque
 from dataclasses import dataclass
 
@@ -229,6 +230,15 @@ class PathFollower:
         self.needs_replan = False
         if self.mode in (FollowerMode.IDLE, FollowerMode.FOLLOW):
             self.mode = FollowerMode.FOLLOW
+
+    def prime(self, stamp: float, commanded_velocity) -> None:
+        """Continue from a command already given at ``stamp``: the next command's acceleration
+        limit starts from ``commanded_velocity`` (3,), m/s, in the frame of the poses (see
+        :func:`rollout`)."""
+        u = np.asarray(commanded_velocity, dtype=np.float64).reshape(3)
+        if not np.isfinite(u).all() or not math.isfinite(stamp):
+            raise PlanningError(f"prime needs a finite stamp and velocity, got {stamp}, {u.tolist()}")
+        self._last_stamp, self._last_cmd_world = float(stamp), u.copy()
 
     def clear(self) -> None:
         """Drop the path and hover."""
@@ -431,3 +441,71 @@ class PathFollower:
         # world -> body through the heading (the drone levels itself)
         return VelocityCommand(vx=float(c * v[0] + s * v[1]), vy=float(-s * v[0] + c * v[1]), vz=float(v[2]),
                                yaw_rate=w)
+
+
+@dataclass(frozen=True)
+class DroneResponse:
+    """How a drone answers a velocity command, as :func:`rollout` models it.
+
+    Attributes
+    ----------
+    lag_s : float
+        First-order lag of the velocity behind its command, seconds (the simulator's AR.Drone 0.3).
+    max_accel : float
+        Largest acceleration, m/s² (the simulator's 4.0).
+    """
+
+    lag_s: float = 0.3
+    max_accel: float = 4.0
+
+    def __post_init__(self):
+        for name in ("lag_s", "max_accel"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise PlanningError(f"DroneResponse.{name} must be finite and > 0, got {v}")
+
+
+def rollout(config: FollowerConfig, path: Path, position, velocity, yaw: float, *, commanded=None,
+            stamp: float = 0.0, horizon_s: float = 1.5, dt: float = 0.05,
+            response: DroneResponse | None = None) -> np.ndarray:
+    """Where a drone goes in the next ``horizon_s`` seconds when a new :class:`PathFollower` of
+    ``config`` flies it along ``path``.
+
+    The drone starts at ``position`` (3,), metres, with ``velocity`` (3,), m/s, heading ``yaw``
+    rad, and the follower continues from the last command ``commanded`` (3,), m/s (default: the
+    velocity). Each ``dt`` the follower's command is answered by ``response`` (the simulator's
+    drone model without its bumper). A planner uses it to see the corner a drone in flight would
+    cut on a new path: the lead puts the path's start where the drone will be, but not its first
+    turn where the drone can make it.
+
+    Returns
+    -------
+    (k, 3) float64
+        The positions from ``position`` on, ``dt`` apart; fewer when the path is done sooner.
+    """
+    r = response or DroneResponse()
+    p = np.array(position, dtype=np.float64).reshape(3)
+    v = np.array(velocity, dtype=np.float64).reshape(3)
+    f = PathFollower(config)
+    f.set_path(path)
+    f.prime(stamp - dt, v if commanded is None else commanded)
+    k = 1.0 - math.exp(-dt / r.lag_s)
+    dv_max = r.max_accel * dt
+    T = np.eye(4)
+    out = [p]
+    for i in range(int(round(horizon_s / dt))):
+        c, s = math.cos(yaw), math.sin(yaw)
+        T[:2, :2] = ((c, -s), (s, c))
+        T[:3, 3] = p
+        cmd = f.command(stamp + i * dt, T)
+        dv = (cmd.linear_world(yaw) - v) * k
+        n = float(np.linalg.norm(dv))
+        if n > dv_max:
+            dv *= dv_max / n
+        p = p + (v + 0.5 * dv) * dt
+        v = v + dv
+        yaw += cmd.yaw_rate * dt  # the yaw's own lag (0.15 s) moves the heading, not the path
+        out.append(p)
+        if f.done:
+            break
+    return np.array(out)

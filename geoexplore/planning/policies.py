@@ -176,6 +176,20 @@ class PolicyConfig:
         bare body radius), that path is kept. 0 turns it off.
     lead_min_speed : float
         Below this speed, m/s, paths start at the drone.
+    rollout : FollowerConfig or None
+        The follower that flies the paths. When set, a path planned in flight (above
+        ``lead_min_speed``) is first flown ahead for ``rollout_s`` in a model of the drone
+        (:func:`~geoexplore.planning.follower.rollout` with ``response``), and a path on which
+        that flight comes within the bare body radius of an occupied voxel is not taken: the next
+        candidate is tried, then the current path is kept while it clears the bare radius, else
+        the plan fails and the drone stops. The lead puts a new path's start where the drone will
+        be, but its first turn can still be one the drone cuts at speed. The loop sets it for the
+        oracle's drone-limit follower; None (the default) plans without it.
+    response : DroneResponse or None
+        ``rollout``'s drone model (None: :class:`~geoexplore.planning.follower.DroneResponse`,
+        the simulator's AR.Drone).
+    rollout_s : float
+        Seconds flown ahead by ``rollout`` (1.5: a drone at 1.5 m/s stops within about 0.75 s).
     opening_sweep : bool
         ``gain``: before its first path, climb to ``sweep_height`` of Ω's height while turning at
         ``yaw_rate_max``, then turn once more in full there (:mod:`geoexplore.planning.sweep`). Off
@@ -216,6 +230,9 @@ class PolicyConfig:
     path_margin: float = 0.1
     motion_lead: float = 0.4
     lead_min_speed: float = 0.3
+    rollout: object | None = None
+    response: object | None = None
+    rollout_s: float = 1.5
     look_along: bool = False
     look: object | None = None
     opening_sweep: bool = False
@@ -238,7 +255,7 @@ class PolicyConfig:
                                 f"{self.vz_max}")
         if self.gain_model not in ("visible", "cluster"):
             raise PlanningError(f"gain_model must be 'visible' or 'cluster', got {self.gain_model!r}")
-        for name in ("path_margin", "motion_lead", "lead_min_speed"):
+        for name in ("path_margin", "motion_lead", "lead_min_speed", "rollout_s"):
             v = getattr(self, name)
             if not (v >= 0 and math.isfinite(v)):
                 raise PlanningError(f"{name} must be finite and >= 0, got {v}")
@@ -373,14 +390,56 @@ class FrontierPlanner:
             return None
         return snapshot.position + cfg.motion_lead * v
 
-    def plan_to(self, checker, start, goal, goal_yaw=None, frontier_id=None, lead=None) -> Path | PlanFailure:
+    def plan_to(self, checker, start, goal, goal_yaw=None, frontier_id=None, lead=None,
+                snapshot: PlannerSnapshot | None = None) -> Path | PlanFailure:
         """RRT* from ``start`` (through ``lead`` first when given, see :meth:`lead_point`) to
-        ``goal`` with this planner's next seed."""
+        ``goal`` with this planner's next seed. With a lead and the ``snapshot`` it was taken
+        from, a path the drone would not fly clear (``PolicyConfig.rollout``) is a failure."""
         from geoexplore.planning.rrt_star import plan_path
 
         self._runs += 1
-        return plan_path(checker, start, goal, goal_yaw=goal_yaw, config=self._rrt_config(),
+        path = plan_path(checker, start, goal, goal_yaw=goal_yaw, config=self._rrt_config(),
                          seed=self.config.seed + self._runs, frontier_id=frontier_id, lead=lead)
+        if path and lead is not None and snapshot is not None and not self._flies_clear(snapshot, checker, path):
+            return PlanFailure("the drone would cut the path's first turn at its speed (PolicyConfig.rollout)")
+        return path
+
+    def _flies_clear(self, snapshot: PlannerSnapshot, checker: CollisionChecker, path: Path) -> bool:
+        """True unless ``PolicyConfig.rollout`` is set and the drone, flying ``path`` from the
+        snapshot's state in its response model, comes within the bare body radius of an obstacle."""
+        cfg = self.config
+        if cfg.rollout is None or cfg.rollout_s <= 0:
+            return True
+        from geoexplore.planning.follower import rollout
+
+        flown = rollout(cfg.rollout, path, snapshot.position, snapshot.velocity, snapshot.yaw,
+                        commanded=snapshot.commanded_velocity, stamp=snapshot.stamp, horizon_s=cfg.rollout_s,
+                        response=cfg.response)
+        return checker.is_path_clear(flown, cfg.collision.radius)
+
+    def _clear_ahead(self, snapshot: PlannerSnapshot, checker: CollisionChecker, bare_only: bool = False) -> bool:
+        """True when the current path ahead of the drone is valid (unless ``bare_only``) or clears
+        the bare body radius (:meth:`CollisionChecker.is_path_clear`): the path margin is for
+        what the map holds only in part, and a drone in flight flies wider than it on a new turn."""
+        rest = None if self.current is None else self._remaining(snapshot.position)
+        if rest is None:
+            return False
+        if not bare_only and checker.is_path_valid(rest):
+            return True
+        bare = self.config.collision.radius
+        return bare < checker.config.radius and checker.is_path_clear(rest, bare)
+
+    def _keep_in_flight(self, old: Path | None, snapshot: PlannerSnapshot, checker: CollisionChecker,
+                        failure: PlanFailure) -> PlanResult:
+        """After ``failure`` to find a new path in flight: keep ``old`` while it clears the bare
+        body radius ahead, else report the failure (the loop then stops the drone)."""
+        if old is None or self.config.rollout is None or self.lead_point(snapshot) is None:
+            return failure
+        self.current = old
+        if self._clear_ahead(snapshot, checker, bare_only=True):
+            return old
+        self.current = None
+        return failure
 
     def _frontier_alive(self, snapshot: PlannerSnapshot) -> bool:
         fid = self.current.frontier_id
@@ -435,12 +494,7 @@ class FrontierPlanner:
 
         if reachable_lead(checker, snapshot.position, lead) is not None:
             return False
-        rest = self._remaining(snapshot.position)
-        if rest is None:
-            return False
-        # the margin is for the map's thin, half-seen things; a turn at speed flies wider than it
-        bare = self.config.collision.radius
-        return checker.is_path_valid(rest) or (bare < checker.config.radius and checker.is_path_clear(rest, bare))
+        return self._clear_ahead(snapshot, checker)
 
     def _note_visit(self, p):
         r = 3 * self.config.goal_reached
@@ -496,7 +550,8 @@ class FrontierPlanner:
         lead = self.lead_point(snapshot)
         for c in ranked[: self.config.max_candidates]:
             tried += 1
-            path = self.plan_to(checker, snapshot.position, c.position, c.yaw, c.frontier_id, lead=lead)
+            path = self.plan_to(checker, snapshot.position, c.position, c.yaw, c.frontier_id, lead=lead,
+                                snapshot=snapshot)
             if path:
                 self._target_centroid = c.centroid
                 return path
@@ -509,7 +564,9 @@ class FrontierPlanner:
         self._check_reached(snapshot)
         if self._still_good(snapshot, checker) or self._cannot_turn(snapshot, checker):
             return self.current
-        return self._choose_new(snapshot, checker)
+        old = self.current
+        res = self._choose_new(snapshot, checker)
+        return res if res else self._keep_in_flight(old, snapshot, checker, res)
 
     def _choose_new(self, snapshot: PlannerSnapshot, checker: CollisionChecker) -> PlanResult:
         self.current = None
@@ -598,7 +655,11 @@ class GainPlanner(FrontierPlanner):
         if not keep and self._cannot_turn(snapshot, checker):
             return self.current
         if self.config.global_tour:
-            return self.current if keep else self._choose_tour(snapshot, checker)
+            if keep:
+                return self.current
+            old = self.current
+            res = self._choose_tour(snapshot, checker)
+            return res if res else self._keep_in_flight(old, snapshot, checker, res)
         if not keep:
             return self._choose_new(snapshot, checker)
         factor = self.config.switch_factor
@@ -741,7 +802,7 @@ class GainPlanner(FrontierPlanner):
                 tried += 1
                 fid = int(cands.frontier_id[i])
                 path = self.plan_to(checker, snapshot.position, cands.position[i], float(cands.yaw[i]), fid,
-                                    lead=lead)
+                                    lead=lead, snapshot=snapshot)
                 if not path:
                     last = path
                     continue
@@ -801,7 +862,8 @@ class GainPlanner(FrontierPlanner):
             if best is not None and best_score >= c.key:
                 break  # optimistic bound of every remaining candidate is below the best planned score
             tried += 1
-            path = self.plan_to(checker, snapshot.position, c.position, c.yaw, c.frontier_id, lead=lead)
+            path = self.plan_to(checker, snapshot.position, c.position, c.yaw, c.frontier_id, lead=lead,
+                                snapshot=snapshot)
             if not path:
                 last = path
                 continue

@@ -7,7 +7,7 @@ from hypothesis import strategies as st
 
 from geoexplore.errors import PlanningError
 from geoexplore.geometry.transforms import make_T, yaw_matrix
-from geoexplore.planning.follower import FollowerConfig, FollowerMode, PathFollower
+from geoexplore.planning.follower import DroneResponse, FollowerConfig, FollowerMode, PathFollower, rollout
 from geoexplore.planning.snapshot import Path, TrackingStatus
 
 DT = 0.05
@@ -191,6 +191,34 @@ def test_without_slam_nearly_stops_where_the_path_turns_back():
     assert x_new < x_old - 0.03  # it comes less far toward the reversing vertex (0.49 against 0.54 m)
     with pytest.raises(PlanningError, match="reverse_speed"):
         FollowerConfig(reverse_speed=0.0)
+
+
+def test_the_rollout_predicts_the_simulated_drone():
+    from geoexplore.messages import VelocityCommand
+    from geoexplore.sim.drone import Drone, DroneState
+
+    cfg, v0 = FollowerConfig.without_slam(), np.array([1.5, 0.0, 0.0])
+    drone = Drone()
+    drone.set_pose(make_T(np.eye(3), [0.0, 0.0, 1.5]), DroneState.FLYING)
+    for _ in range(30):  # at full speed along x
+        drone.step(VelocityCommand(vx=1.5), DT)
+    p0 = drone.position
+    path = Path(p0 + np.array([[0.0, 0.0, 0.0], [0.6, 0.0, 0.0], [0.6, -2.0, 0.3]]), np.zeros(3))  # a 90° turn
+    predicted = rollout(cfg, path, p0, drone.velocity_world, drone.yaw, commanded=v0, stamp=3.0)
+    f = PathFollower(cfg)
+    f.set_path(path)
+    f.prime(3.0 - DT, v0)
+    flown = [p0]
+    for k in range(len(predicted) - 1):
+        drone.step(f.command(3.0 + k * DT, drone.T_world_body), DT)
+        flown.append(drone.position)
+    assert len(predicted) == 31  # 1.5 s
+    np.testing.assert_allclose(predicted, np.array(flown), atol=0.02)  # 1.3 cm at most
+    assert predicted[:, 0].max() - p0[0] > 0.8  # 0.2 m and more past the vertex: the corner it cuts
+    with pytest.raises(PlanningError, match="lag_s"):
+        DroneResponse(lag_s=0.0)
+    with pytest.raises(PlanningError, match="finite"):
+        PathFollower(cfg).prime(0.0, (np.nan, 0.0, 0.0))
 
 
 def _time_to_goal(cfg, yaw0, goal_yaw):

@@ -9,6 +9,7 @@ from geoexplore.errors import PlanningError
 from geoexplore.mapping.frontiers import Frontier, FrontierTracker
 from geoexplore.mapping.viewpoints import Viewpoint
 from geoexplore.messages import VelocityCommand
+from geoexplore.planning.follower import FollowerConfig, rollout
 from geoexplore.planning.policies import (
     GainPlanner,
     Planner,
@@ -168,6 +169,29 @@ def test_a_drone_too_fast_to_turn_keeps_a_path_clear_by_its_bare_radius(room_map
         r = planner.plan(snap(room_map, p, later, velocity=fast, obstacles=[seen]))
         assert planner.checker.is_path_clear(path.waypoints, CFG.collision.radius) is kept
         assert (r is path) is kept
+
+
+@pytest.mark.parametrize("policy", ["gain", "nearest"])
+def test_a_new_path_whose_first_turn_the_drone_would_cut_is_not_taken(room_map, policy):
+    p, v = np.array([2.9, 3.0, 1.5]), np.array([1.5, 0.0, 0.0])  # at full speed, 0.95 m before the wall's face
+    flown = dataclasses.replace(CFG, rollout=FollowerConfig.without_slam())
+    fs = (frontier(1, [(3.2, 1.2, 1.5)]),)
+    planner = make_planner(policy, CFG)
+    plain = planner.plan(snap(room_map, p, fs, velocity=v, commanded_velocity=v))
+    assert isinstance(plain, Path) and plain.info["lead"]  # the half lead, then a 90° turn 0.65 m off the wall
+    flight = rollout(flown.rollout, plain, p, v, 0.0)
+    assert flight[:, 0].max() > 3.5 and not planner.checker.is_path_clear(flight, CFG.collision.radius)
+    r = make_planner(policy, flown).plan(snap(room_map, p, fs, velocity=v, commanded_velocity=v))
+    assert isinstance(r, PlanFailure) and "first turn" in r.reason
+    slow = make_planner(policy, flown).plan(snap(room_map, p, fs, velocity=v / 6, commanded_velocity=v / 6))
+    assert isinstance(slow, Path)
+    # with a current path whose frontier has gone, and no new one it can fly, it keeps the current one
+    planner = make_planner(policy, flown)
+    old = planner.plan(snap(room_map, p, (frontier(2, [(1.5, 1.5, 1.5)]),)))
+    assert isinstance(old, Path)
+    assert planner.plan(snap(room_map, p, fs, velocity=v, commanded_velocity=v)) is old
+    with pytest.raises(PlanningError, match="rollout_s"):
+        PolicyConfig(rollout_s=float("nan"))
 
 
 def test_the_frontier_policies_plan_with_the_path_margin():
