@@ -427,7 +427,8 @@ class FrontierPlanner:
         if not bare_only and checker.is_path_valid(rest):
             return True
         bare = self.config.collision.radius
-        return bare < checker.config.radius and checker.is_path_clear(rest, bare)
+        # without a margin is_path_valid has already decided (it is the stricter test)
+        return (bare_only or bare < checker.config.radius) and checker.is_path_clear(rest, bare)
 
     def _keep_in_flight(self, old: Path | None, snapshot: PlannerSnapshot, checker: CollisionChecker,
                         failure: PlanFailure) -> PlanResult:
