@@ -417,11 +417,12 @@ class FrontierPlanner:
                         response=cfg.response)
         return checker.is_path_clear(flown, cfg.collision.radius)
 
-    def _clear_ahead(self, snapshot: PlannerSnapshot, checker: CollisionChecker, bare_only: bool = False) -> bool:
-        """True when the current path ahead of the drone is valid (unless ``bare_only``) or clears
-        the bare body radius (:meth:`CollisionChecker.is_path_clear`): the path margin is for
-        what the map holds only in part, and a drone in flight flies wider than it on a new turn."""
-        rest = None if self.current is None else self._remaining(snapshot.position)
+    def _clear_ahead(self, snapshot: PlannerSnapshot, checker: CollisionChecker, path: Path,
+                     bare_only: bool = False) -> bool:
+        """True when ``path`` ahead of the drone is valid (unless ``bare_only``) or clears the bare
+        body radius (:meth:`CollisionChecker.is_path_clear`): the path margin is for what the map
+        holds only in part, and a drone in flight flies wider than it on a new turn."""
+        rest = self._remaining(snapshot.position, path)
         if rest is None:
             return False
         if not bare_only and checker.is_path_valid(rest):
@@ -430,17 +431,18 @@ class FrontierPlanner:
         # without a margin is_path_valid has already decided (it is the stricter test)
         return (bare_only or bare < checker.config.radius) and checker.is_path_clear(rest, bare)
 
-    def _keep_in_flight(self, old: Path | None, snapshot: PlannerSnapshot, checker: CollisionChecker,
-                        failure: PlanFailure) -> PlanResult:
-        """After ``failure`` to find a new path in flight: keep ``old`` while it clears the bare
-        body radius ahead, else report the failure (the loop then stops the drone)."""
-        if old is None or self.config.rollout is None or self.lead_point(snapshot) is None:
-            return failure
-        self.current = old
-        if self._clear_ahead(snapshot, checker, bare_only=True):
+    def _choose_or_keep(self, choose: Callable, snapshot: PlannerSnapshot, checker: CollisionChecker) -> PlanResult:
+        """``choose(snapshot, checker)`` a new path; when it fails in flight with
+        ``PolicyConfig.rollout`` set, keep the current path while it clears the bare body radius
+        ahead, else report the failure (the loop then stops the drone)."""
+        old = self.current
+        res = choose(snapshot, checker)
+        if res or old is None or self.config.rollout is None or self.lead_point(snapshot) is None:
+            return res
+        if self._clear_ahead(snapshot, checker, old, bare_only=True):
+            self.current = old
             return old
-        self.current = None
-        return failure
+        return res
 
     def _frontier_alive(self, snapshot: PlannerSnapshot) -> bool:
         fid = self.current.frontier_id
@@ -453,9 +455,10 @@ class FrontierPlanner:
         return c is not None and any(np.linalg.norm(np.asarray(f.centroid) - c) <= self.config.frontier_match
                                      for f in snapshot.frontiers)
 
-    def _remaining(self, p: np.ndarray) -> np.ndarray | None:
-        """Waypoints still ahead of ``p`` on the current path, starting at ``p``; None when reached."""
-        W = self.current.waypoints
+    def _remaining(self, p: np.ndarray, path: Path | None = None) -> np.ndarray | None:
+        """Waypoints still ahead of ``p`` on ``path`` (default the current one), starting at
+        ``p``; None when reached."""
+        W = (self.current if path is None else path).waypoints
         if np.linalg.norm(W[-1] - p) <= self.config.goal_reached:
             return None
         seg = W[1:] - W[:-1]
@@ -495,7 +498,7 @@ class FrontierPlanner:
 
         if reachable_lead(checker, snapshot.position, lead) is not None:
             return False
-        return self._clear_ahead(snapshot, checker)
+        return self._clear_ahead(snapshot, checker, self.current)
 
     def _note_visit(self, p):
         r = 3 * self.config.goal_reached
@@ -565,9 +568,7 @@ class FrontierPlanner:
         self._check_reached(snapshot)
         if self._still_good(snapshot, checker) or self._cannot_turn(snapshot, checker):
             return self.current
-        old = self.current
-        res = self._choose_new(snapshot, checker)
-        return res if res else self._keep_in_flight(old, snapshot, checker, res)
+        return self._choose_or_keep(self._choose_new, snapshot, checker)
 
     def _choose_new(self, snapshot: PlannerSnapshot, checker: CollisionChecker) -> PlanResult:
         self.current = None
@@ -656,11 +657,7 @@ class GainPlanner(FrontierPlanner):
         if not keep and self._cannot_turn(snapshot, checker):
             return self.current
         if self.config.global_tour:
-            if keep:
-                return self.current
-            old = self.current
-            res = self._choose_tour(snapshot, checker)
-            return res if res else self._keep_in_flight(old, snapshot, checker, res)
+            return self.current if keep else self._choose_or_keep(self._choose_tour, snapshot, checker)
         if not keep:
             return self._choose_new(snapshot, checker)
         factor = self.config.switch_factor

@@ -68,7 +68,8 @@ class PlannerSnapshot:
         The drone's velocity in the world frame, m/s (the loop's: navdata's body velocity turned by
         the heading, no ground truth). Zeros when unknown.
     commanded_velocity : (3,) float64
-        The last velocity the loop commanded, world frame, m/s (the follower's, after its limits).
+        The linear velocity of the loop's last command, world frame, m/s (whatever sent it: the
+        follower, a planner's command or the look-around).
         While the drone speeds up it lags this command, so where it will be is set by the command
         more than by ``velocity``. Zeros when unknown.
     """
