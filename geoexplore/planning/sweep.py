@@ -9,7 +9,9 @@ Measured (docs/benchmarks/explore.md, session 18; oracle mode, room seeds 0-89, 
 time to 90 % coverage fell from 14.1 to 12.1 s (mean 14.4 -> 12.9 s; median ratio against
 ``nearest`` 1.42 -> 1.62), testworld seeds 0-5 were unchanged (mean 337 -> 336 s). Since session 20's
 in-flight rules no room run with it has touched an obstacle (seeds 0-149; session 18 had 3 of 90).
-It stays off by default because its climb goes into unknown space above the start (Safety, below).
+It stays off by default because its climb goes into unknown space above the start (Safety, below),
+and because in testworld it now costs time: seeds 0-7 had a median t90 of 358 s with it, 328 s without
+(session 22).
 
 It is a sequence of velocity commands (the loop then asks the planner every step): yaw at the full
 rate, and climb (or descend) toward the vantage height. The sweep ends one full turn (``2 pi / yaw
