@@ -86,10 +86,9 @@ class ExploreConfig:
     oracle_opening_sweep : bool
         ``oracle_follower="drone"``: ``gain`` opens with a climb to 60 % of Ω's height while turning,
         then a full turn there (``PolicyConfig.opening_sweep``, :mod:`geoexplore.planning.sweep`).
-        Off by default: in the room it shortens the median time to 90 % coverage from 15.1 to
-        12.1 s over 90 seeds (none of them touched an obstacle, with or without it, in session 20;
-        docs/benchmarks/explore.md), but like a take-off the climb goes up into space the front
-        camera has not seen, so it is for worlds known to have no overhang above the start.
+        Off by default: it is faster in the room but slower in testworld, and like a take-off its
+        climb goes up into space the front camera has not seen, so it is for worlds known to have
+        no overhang above the start (figures: :mod:`geoexplore.planning.sweep`).
     landmark_obstacles : int
         slam mode: a voxel hit by the map points of this many keyframe scans stays an obstacle for
         the planner even when later free-space rays clear it in the map (thin structures such as
