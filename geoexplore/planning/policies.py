@@ -36,6 +36,7 @@ when RRT* finds no path to a candidate, try the next one):
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import logging
 import math
 from collections.abc import Callable
@@ -324,6 +325,7 @@ class FrontierPlanner:
         self.current: Path | None = None
         self._target_centroid: np.ndarray | None = None
         self._runs = 0
+        self._skipped = 0  # goals the body does not fit at, skipped by the last choice (see _fitting)
         self._visits: list[list] = []  # [position, count] of reached goals
         self._invalidated = False
         # frontier id -> (the Frontier, k, its candidate rows) of the last candidates() call: a frontier object
@@ -543,7 +545,7 @@ class FrontierPlanner:
     def rank(self, snapshot: PlannerSnapshot, cands: CandidateSet) -> list[Candidate]:
         """The candidates worth an RRT* run, best first (ties keep the frontier order: deterministic)."""
         key = np.asarray(self.score(snapshot, cands), dtype=np.float64)
-        order = np.argsort(-key, kind="stable")[: self.config.max_candidates + 1]
+        order = np.argsort(-key, kind="stable")  # all of them: goals the body does not fit at are skipped
         return [Candidate(int(cands.frontier_id[i]), cands.centroid[i], cands.position[i], float(cands.yaw[i]),
                           float(cands.gain[i]), float(key[i])) for i in order]
 
@@ -552,7 +554,10 @@ class FrontierPlanner:
         tried = 0
         last = None
         lead = self.lead_point(snapshot)
-        for c in ranked[: self.config.max_candidates]:
+        self._skipped = 0
+        for c in self._fitting(checker, ranked, lambda c: c.position):
+            if tried >= self.config.max_candidates:
+                break
             tried += 1
             path = self.plan_to(checker, snapshot.position, c.position, c.yaw, c.frontier_id, lead=lead,
                                 snapshot=snapshot)
@@ -561,7 +566,27 @@ class FrontierPlanner:
                 return path
             last = path
         return PlanFailure(f"no reachable frontier: {tried} best candidate viewpoints tried"
-                           + (f", last: {last.reason}" if last is not None else ""))
+                           + (f", last: {last.reason}" if last is not None else "") + self._skipped_note())
+
+    def _fitting(self, checker: CollisionChecker, items, position: Callable):
+        """Lazily, in order, the ``items`` whose goal ``position(item)`` (3,) the planner's body fits at
+        (``checker.is_state_valid``); the others are counted in ``self._skipped``.
+
+        The viewpoint layer keeps a viewpoint ``ViewpointConfig.clearance`` (0.4 m) from obstacles and
+        unknown space, but a body grown by ``path_margin`` is wider than that in slam mode (0.5 m), and
+        RRT* refuses such a goal before it samples anything. Counted against ``max_candidates``, the same
+        few refused goals failed every replan while reachable ones waited further down the list (room,
+        slam mode, seed 13: stuck at 12 % coverage after 43 s; seed 15: 40 s without a plan).
+        """
+        for item in items:
+            if checker.is_state_valid(position(item)):
+                yield item
+            else:
+                self._skipped += 1
+
+    def _skipped_note(self) -> str:
+        n = self._skipped
+        return f"; {n} viewpoints skipped, in collision or unknown space for the planner's body" if n else ""
 
     def plan(self, snapshot: PlannerSnapshot) -> PlanResult:
         checker = self.bind(snapshot)
@@ -793,8 +818,11 @@ class GainPlanner(FrontierPlanner):
         sizes = {int(f.id): f.size for f in snapshot.frontiers}
         tried, last = 0, None
         lead = self.lead_point(snapshot)
+        self._skipped = 0
         for k, rows in enumerate(clusters):
-            for i in rows[:2]:
+            if tried >= self.config.max_candidates:
+                break
+            for i in itertools.islice(self._fitting(checker, rows, lambda i: cands.position[i]), 2):
                 if tried >= self.config.max_candidates:
                     break
                 tried += 1
@@ -813,7 +841,7 @@ class GainPlanner(FrontierPlanner):
                                     look=self._look(snapshot, path))
                 return self.current
         return PlanFailure(f"no reachable frontier: {tried} viewpoints along the tour tried"
-                           + (f", last: {last.reason}" if last is not None else ""))
+                           + (f", last: {last.reason}" if last is not None else "") + self._skipped_note())
 
     def _look(self, snapshot: PlannerSnapshot, path: Path):
         """``look_along``: the path's look schedule (:func:`~geoexplore.planning.look.look_schedule`), or None."""
@@ -856,7 +884,10 @@ class GainPlanner(FrontierPlanner):
             return result
         best, best_score, tried, last = None, -np.inf, 0, None
         lead = self.lead_point(snapshot)
-        for c in ranked[: self.config.max_candidates]:
+        self._skipped = 0
+        for c in self._fitting(checker, ranked, lambda c: c.position):
+            if tried >= self.config.max_candidates:
+                break
             if best is not None and best_score >= c.key:
                 break  # optimistic bound of every remaining candidate is below the best planned score
             tried += 1
@@ -870,7 +901,7 @@ class GainPlanner(FrontierPlanner):
                 best, best_score, best_c = path, score, c
         if best is None:
             return PlanFailure(f"no reachable frontier: {tried} best candidate viewpoints tried"
-                               + (f", last: {last.reason}" if last is not None else ""))
+                               + (f", last: {last.reason}" if last is not None else "") + self._skipped_note())
         self._target_centroid = best_c.centroid
         return Path(best.waypoints, best.yaws, best.frontier_id,
                     info={**best.info, "score": best_score, "gain": best_c.gain})

@@ -382,3 +382,18 @@ def test_candidate_rows_reused_across_replans_equal_fresh_ones():
         m.insert_scan(cast(o, fibonacci_dirs(3000), boxes), np.array(o))
         ft.update(m)
     assert cached._rows_cache.keys() == {int(f.id) for f in fs}
+
+
+@pytest.mark.parametrize("policy, config", [("nearest", CFG), ("gain", CFG), ("gain", GREEDY)],
+                         ids=["nearest", "gain-tour", "gain-greedy"])
+def test_goals_the_planners_body_does_not_fit_at_do_not_use_up_the_rrt_budget(room_map, policy, config):
+    # more wall-bound viewpoints than max_candidates (6), nearer than the one reachable viewpoint: each is
+    # refused without an RRT* run, so the search goes on to the reachable one instead of failing every replan
+    walled = tuple(frontier(i, [(3.95, y, 1.0)]) for i, y in enumerate((0.8, 1.2, 1.6, 2.0, 2.4, 2.8, 3.2), 1))
+    reachable = frontier(8, [(1.5, 7.0, 3.0)])
+    planner = make_planner(policy, config)
+    r = planner.plan(snap(room_map, frontiers=walled + (reachable,)))
+    assert isinstance(r, Path) and r.frontier_id == 8
+    assert planner.checker.is_path_valid(r.waypoints)
+    failed = make_planner(policy, config).plan(snap(room_map, frontiers=walled))
+    assert isinstance(failed, PlanFailure) and "7 viewpoints skipped" in failed.reason
