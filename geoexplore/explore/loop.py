@@ -152,19 +152,6 @@ class Explorer:
             raise ExploreError(f"planner must have a name and a plan(snapshot) method, got {type(planner).__name__}")
         self.planner = planner
         self.follower = PathFollower(fol)
-        self.look_around = None
-        if cfg.mode == "slam":
-            from geoexplore.explore.look_around import SlamLookAround
-            from geoexplore.planning.collision import CollisionChecker, CollisionConfig
-
-            # the fallback's legs are checked against the occupied voxels with the body slam mode plans
-            # with (unknown space does not stop them: see the module), and turn at the rate the follower
-            # allows at their speed, the init flight's
-            body = CollisionConfig(radius=self.drone.config.body.radius + SLAM_PATH_MARGIN, unknown_is_obstacle=False)
-            v = cfg.init_speed
-            w = min(fol.yaw_rate_max, fol.yaw_rate_hover + fol.yaw_per_speed * v)
-            self.look_around = SlamLookAround(CollisionChecker(self.omega, body), speed=v, leg_s=2.0, yaw_rate=w,
-                                              hover_yaw_rate=fol.yaw_rate_hover)
         self.reward = RewardTracker()
         self.dead_reckoning = DeadReckoning(start[:3, 3], use_altitude=False)
         self.coverage_eval = CoverageEvaluator(self.world, self.map, cfg.coverage_samples, cfg.surface_samples,
@@ -413,7 +400,6 @@ class Explorer:
                 self._recovering = False
                 self._replan(t, T_ctrl, colliding, status)
             cmd_f = self.follower.command(t, T_ctrl, colliding, status)
-            fallback = False
             if self.follower.mode in (FollowerMode.BACKOFF, FollowerMode.RETRACE) or colliding:
                 cmd = cmd_f
             elif self._planner_cmd is not None:
@@ -421,9 +407,7 @@ class Explorer:
             elif self.follower.path is not None:
                 cmd = cmd_f
             else:
-                cmd, fallback = self._look_around(T_ctrl), True
-            if not fallback and self.look_around is not None:
-                self.look_around.reset()  # a plan (or a back-off) flies now: the next fallback starts afresh
+                cmd = self._look_around()
             if not isinstance(cmd, VelocityCommand):
                 raise ExploreError(f"planner command must be a VelocityCommand, got {type(cmd).__name__}")
         self._cmd_world = cmd.linear_world(yaw_of(T_ctrl))
@@ -469,16 +453,15 @@ class Explorer:
         self._last_est = T
         return T
 
-    def _look_around(self, T_ctrl):
-        """What to do without a plan: turn (oracle); in slam mode turn slowly while flying legs out
-        along the heading and back, each outward one checked against the map's obstacles
-        (:mod:`geoexplore.explore.look_around`): turning in place loses monocular tracking and hovering
-        makes no new keyframes, so the map (and with it the planner) would never get new input."""
+    def _look_around(self):
+        """What to do without a plan: turn (oracle); in slam mode fly the small closed square of the
+        initialisation again, because turning in place loses monocular tracking and hovering makes
+        no new keyframes, so the map (and with it the planner) would never get new input."""
         from geoexplore.messages import VelocityCommand
 
         if self.slam is None:
             return VelocityCommand(yaw_rate=self.config.look_around_rate)
-        return self.look_around.command(self.stamp, T_ctrl, self.map)
+        return self._init_command(self.stamp)
 
     # ------------------------------------------------------------------ slam
     def _slam_step(self, t, nav, p_dr) -> str:
