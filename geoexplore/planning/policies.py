@@ -543,9 +543,10 @@ class FrontierPlanner:
         raise NotImplementedError
 
     def rank(self, snapshot: PlannerSnapshot, cands: CandidateSet) -> list[Candidate]:
-        """The candidates worth an RRT* run, best first (ties keep the frontier order: deterministic)."""
+        """Every candidate, best first (ties keep the frontier order: deterministic). :meth:`choose` tries
+        them in this order, skipping goals the body does not fit at, up to ``max_candidates`` RRT* runs."""
         key = np.asarray(self.score(snapshot, cands), dtype=np.float64)
-        order = np.argsort(-key, kind="stable")  # all of them: goals the body does not fit at are skipped
+        order = np.argsort(-key, kind="stable")
         return [Candidate(int(cands.frontier_id[i]), cands.centroid[i], cands.position[i], float(cands.yaw[i]),
                           float(cands.gain[i]), float(key[i])) for i in order]
 
