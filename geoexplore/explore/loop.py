@@ -37,6 +37,8 @@ from geoexplore.geometry.transforms import T_BODY_CAM, yaw_matrix
 log = logging.getLogger(__name__)
 
 SLAM_PATH_MARGIN = 0.25  # m beyond the body radius for planned paths in slam mode (PolicyConfig.path_margin)
+# m beyond the body radius for slam mode's unplanned square (move_guard): the viewpoint layer's clearance, 0.4 m
+MOVE_GUARD_MARGIN = 0.15
 
 
 @dataclass(frozen=True)
@@ -152,6 +154,11 @@ class Explorer:
             raise ExploreError(f"planner must have a name and a plan(snapshot) method, got {type(planner).__name__}")
         self.planner = planner
         self.follower = PathFollower(fol)
+        self.move_guard = None
+        if cfg.mode == "slam":
+            from geoexplore.explore.move_guard import MoveGuard
+
+            self.move_guard = MoveGuard(self.omega, self.drone.config.body.radius + MOVE_GUARD_MARGIN)
         self.reward = RewardTracker()
         self.dead_reckoning = DeadReckoning(start[:3, 3], use_altitude=False)
         self.coverage_eval = CoverageEvaluator(self.world, self.map, cfg.coverage_samples, cfg.surface_samples,
@@ -383,7 +390,7 @@ class Explorer:
         if self.phase == "takeoff":
             cmd = self._takeoff_command(t, nav)
         elif self.phase == "init":
-            cmd = self._init_command(t)
+            cmd = self._init_command(t, T_ctrl)
             if colliding:
                 cmd = self.follower.command(t, T_ctrl, True, TrackingStatus.OK)
         else:
@@ -407,7 +414,7 @@ class Explorer:
             elif self.follower.path is not None:
                 cmd = cmd_f
             else:
-                cmd = self._look_around()
+                cmd = self._look_around(T_ctrl)
             if not isinstance(cmd, VelocityCommand):
                 raise ExploreError(f"planner command must be a VelocityCommand, got {type(cmd).__name__}")
         self._cmd_world = cmd.linear_world(yaw_of(T_ctrl))
@@ -453,15 +460,16 @@ class Explorer:
         self._last_est = T
         return T
 
-    def _look_around(self):
+    def _look_around(self, T_ctrl):
         """What to do without a plan: turn (oracle); in slam mode fly the small closed square of the
         initialisation again, because turning in place loses monocular tracking and hovering makes
-        no new keyframes, so the map (and with it the planner) would never get new input."""
+        no new keyframes, so the map (and with it the planner) would never get new input. Its legs
+        are checked in the map first (:mod:`geoexplore.explore.move_guard`)."""
         from geoexplore.messages import VelocityCommand
 
         if self.slam is None:
             return VelocityCommand(yaw_rate=self.config.look_around_rate)
-        return self._init_command(self.stamp)
+        return self._init_command(self.stamp, T_ctrl)
 
     # ------------------------------------------------------------------ slam
     def _slam_step(self, t, nav, p_dr) -> str:
@@ -519,12 +527,15 @@ class Explorer:
             return 0.0
         return self.config.scale_flight_m / self.config.init_speed
 
-    def _init_command(self, t):
+    def _init_command(self, t, T_ctrl):
         """Scripted initialisation flight: translation with parallax, then a closed square.
 
         Monocular SLAM initialises from translation (never from rotation in place), and the
         alignment needs motion that is not collinear. The thesis' protocol (take off, short
         forward flight) comes first, then the square's sides (left, back, right), repeated.
+        In slam mode each step's remaining leg is checked against the map's obstacles at the
+        estimated pose ``T_ctrl`` (:mod:`geoexplore.explore.move_guard`; before the first
+        alignment the map is empty and every leg is flown).
         """
         from geoexplore.messages import VelocityCommand
 
@@ -533,11 +544,15 @@ class Explorer:
         dt0 = t - self._init_started
         fwd = self._scale_flight_s()
         if dt0 < fwd:
-            return VelocityCommand(vx=v)
-        k = int(((dt0 - fwd) // side) % 6)
-        legs = [(v, 0.0), (0.0, v), (-v, 0.0), (0.0, -v), (v, 0.0), (-v, 0.0)]
-        vx, vy = legs[k]
-        return VelocityCommand(vx=vx, vy=vy)
+            cmd, left = VelocityCommand(vx=v), fwd - dt0
+        else:
+            k = int(((dt0 - fwd) // side) % 6)
+            legs = [(v, 0.0), (0.0, v), (-v, 0.0), (0.0, -v), (v, 0.0), (-v, 0.0)]
+            vx, vy = legs[k]
+            cmd, left = VelocityCommand(vx=vx, vy=vy), side - (dt0 - fwd) % side
+        if self.move_guard is None:
+            return cmd
+        return self.move_guard.command(cmd, T_ctrl, left, self.map, self._landmarks)
 
     # ------------------------------------------------------------------ planning
     def snapshot(self, t, T_world_body, colliding, tracking):

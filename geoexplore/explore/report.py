@@ -131,7 +131,10 @@ def summarize(explorer) -> dict:
                          "sampled": ex.coverage_eval.sampled,
                          "surface_points": int(ex.coverage_eval.surface_points.shape[0])},
         "planning": {"replans": ex.n_replans, "paths": ex.n_paths, "failures": ex.n_plan_failures,
-                     "frontiers_left": ex.frontiers.n_clusters},
+                     "frontiers_left": ex.frontiers.n_clusters,
+                     # slam mode: steps of the unplanned square flown reversed / held by the move guard
+                     "square_reversed_steps": getattr(ex.move_guard, "reversed_steps", 0),
+                     "square_held_steps": getattr(ex.move_guard, "held_steps", 0)},
         "replan_ms_median": float(np.median(rw) * 1e3) if rw else None,
         "replan_ms_p95": float(np.percentile(rw, 95) * 1e3) if rw else None,
         "steps": ex.step_index,
