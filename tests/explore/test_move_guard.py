@@ -9,6 +9,7 @@ from geoexplore.explore import ExploreConfig, Explorer
 from geoexplore.explore.move_guard import MoveGuard
 from geoexplore.messages import VelocityCommand
 from geoexplore.planning.scenes import ROOM, room_boxes, scanned_map
+from geoexplore.sim.collision import level_pose
 
 
 @pytest.fixture(scope="module")
@@ -18,11 +19,7 @@ def room_map():
 
 
 def pose(p, yaw=0.0):
-    T = np.eye(4)
-    c, s = math.cos(yaw), math.sin(yaw)
-    T[:3, :3] = [[c, -s, 0], [s, c, 0], [0, 0, 1]]
-    T[:3, 3] = p
-    return T
+    return level_pose(np.asarray(p, float), yaw)
 
 
 def fly(guard, m, cmd, p, yaw, seconds, dt=0.05, obstacles=None):
