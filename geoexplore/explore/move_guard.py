@@ -21,6 +21,7 @@ import numpy as np
 
 from geoexplore.messages import VelocityCommand
 from geoexplore.planning.collision import CollisionChecker, CollisionConfig
+from geoexplore.planning.snapshot import yaw_of
 
 
 class MoveGuard:
@@ -61,8 +62,7 @@ class MoveGuard:
             sequence only grows, so the rows beyond those already added are the new ones.
         """
         T = np.asarray(T_world_body, dtype=np.float64)
-        yaw = float(np.arctan2(T[1, 0], T[0, 0]))
-        v = cmd.linear_world(yaw)
+        v = cmd.linear_world(yaw_of(T))
         speed = float(np.linalg.norm(v))
         if speed < 1e-9:
             return cmd
