@@ -99,6 +99,8 @@ class SlamPerception:
         self._next_align = 0.0
         self._sim3: Sim3 | None = None
         self._map_id = 0
+        self._corrections = 0  # the SLAM's pose_corrections already re-read into the window
+        self.n_realigned = 0
         self._pending_kf: list[int] = []
         self._inserted_kf: set = set()
         self._init_slam: list = []  # slam centres during the scale-init flight (real life)
@@ -130,6 +132,9 @@ class SlamPerception:
             self._init_ref.clear()
             self._first_kf_ref = None
             changed = True
+        if self.slam.pose_corrections != self._corrections:
+            self._corrections = self.slam.pose_corrections
+            self._realign(stamp)
         self.align.add_reference(stamp, ref_position)
         tick = stamp + 1e-9 >= self._next_align
         if res.tracked and tick:
@@ -175,6 +180,24 @@ class SlamPerception:
         if est:
             self._sim3 = est.sim3
             self.alignment_log.append((est.stamp, est.s, est.residual_rmse))
+
+    def _realign(self, stamp: float) -> None:
+        """A loop closure or a global BA moved the SLAM's past poses: the window's SLAM positions are
+        re-read at the corrected poses and the Sim(3) re-estimated at once (the thesis' alignment node
+        fitted the stale window for its next 5 s; in the room that put the pose estimate 0.8-1 m off
+        for a second after a loop)."""
+        stamps = self.align.pairs()[0]
+        if not len(stamps):
+            return
+        tr = self.slam.recent_trajectory(float(stamps[0]) - self.align.config.max_gap)
+        est = self.align.on_map_changed(tr.timestamps, tr.poses_se3[:, :3, 3])
+        self.last_alignment = est
+        self.n_realigned += 1
+        if est:
+            self._sim3 = est.sim3
+            self.alignment_log.append((est.stamp, est.s, est.residual_rmse))
+        log.info("t=%.2f: SLAM corrected its poses; alignment re-estimated from %d pairs (%s)", stamp,
+                 self.align.n_pairs, "ok" if est else est.reason)
 
     def _scale_init(self) -> None:
         """The thesis' protocol: scale from the forward flight, pose of the first keyframe from navdata."""

@@ -146,6 +146,7 @@ def summarize(explorer) -> dict:
         data["slam"] = {k: v for k, v in st.items() if k not in ("init_time_s", "fps_excl_init")}
         data["slam"]["keyframe_scans"] = ex.slam.n_keyframes
         data["slam"]["alignment_scale"] = ex.slam.sim3.s if ex.slam.sim3 is not None else None
+        data["slam"]["alignment_realigned"] = ex.slam.n_realigned
         sc = ex.slam.scale_init
         data["slam"]["scale_init"] = (None if sc is None else
                                       {"scale": sc.scale, "n_pairs": sc.n_pairs,

@@ -12,6 +12,8 @@ at the loop). The SLAM world frame is the first keyframe's camera frame; the sca
 map's median depth 1.
 """
 
+import bisect
+import itertools
 import logging
 import time
 from dataclasses import dataclass, replace
@@ -132,6 +134,7 @@ class Slam:
         self._t_first = None
         self.loops = 0
         self.merges = 0
+        self.pose_corrections = 0  # loops closed and global BAs landed: past poses moved as a whole
         self._map_db = None  # keyframe database of a loaded map, for relocalisation without a loop closer
         self._ba_runner = BundleAdjustRunner(worker=config.ba_worker and config.local_ba
                                              and config.mapping.ba_lag_frames > 0)
@@ -259,6 +262,7 @@ class Slam:
         """After a deferred global BA moved the map: the last frame follows its reference keyframe."""
         if not applied:
             return
+        self.pose_corrections += 1
         ref = self._ref_kf
         if ref_before is not None and ref is not None and ref.id in self.map.keyframes and self._last is not None \
                 and self._last.T_cam_world is not None:
@@ -360,6 +364,7 @@ class Slam:
             res = self.loop_closer.process(kf)
         if res:
             self.loops += 1
+            self.pose_corrections += 1
             log.info("loop closed: keyframe %d <-> %d (%d matches)", res.kf_id, res.loop_kf_id, res.n_matches)
         if res or self.loop_closer.gbas_landed != landed:  # a loop candidate lands the GBA in flight first
             self._cache_keyframes()
@@ -743,9 +748,18 @@ class Slam:
 
     def trajectory(self) -> Trajectory:
         """Every tracked frame's ``T_world_cam`` (of the map with most tracked frames), after local BA."""
-        mid = self._main_map_id()
+        return self._map_trajectory(self._main_map_id())
+
+    def recent_trajectory(self, since: float) -> Trajectory:
+        """The current map's tracked frames stamped ``since`` (seconds) or later, at the keyframe poses
+        of now: after a loop closure or a global BA (``pose_corrections``) they are the corrected ones."""
+        start = bisect.bisect_left(self._records, float(since), key=lambda r: r[0])
+        return self._map_trajectory(self.map_id, start)
+
+    def _map_trajectory(self, mid: int, start: int = 0) -> Trajectory:
+        """The tracked frames of map ``mid`` among the records from index ``start`` on."""
         ts, poses = [], []
-        for t, _state, map_id, ref_id, rel in self._records:
+        for t, _state, map_id, ref_id, rel in itertools.islice(self._records, start, None):
             if map_id != mid or rel is None:
                 continue
             T_ref = self._kf_pose_now(ref_id, map_id) if map_id == self.map_id else None

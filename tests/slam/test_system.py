@@ -64,6 +64,10 @@ def test_room_orbit_tracks_accurately(room60):
     assert results[first].is_keyframe
     traj = slam.trajectory()
     assert len(traj) == sum(r.tracked for r in results)
+    # the frames from a stamp on, as the alignment re-reads them after a loop
+    recent = slam.recent_trajectory(float(traj.timestamps[-20]))
+    assert np.array_equal(recent.timestamps, traj.timestamps[-20:])
+    assert np.array_equal(recent.poses_se3, traj.poses_se3[-20:])
     path = Trajectory(stamps, poses).subset(np.searchsorted(stamps, traj.timestamps)).path_length
     e = ate(traj, stamps, poses)
     assert e < 0.05 and e < 0.01 * path, f"ATE {e:.4f} m over {path:.2f} m"
@@ -305,6 +309,7 @@ def test_long_loss_starts_a_new_map(room60):
     # the accessors keep reporting the map with most tracked frames
     assert len(slam.keyframe_trajectory()) == n_kf
     assert len(slam.trajectory()) == sum(r.tracked for r in results)
+    assert len(slam.recent_trajectory(0.0)) == 0  # the new map has tracked nothing yet
 
 
 def test_save_load_and_localize_in_a_frozen_map(room60, tmp_path):
