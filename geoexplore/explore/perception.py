@@ -183,9 +183,9 @@ class SlamPerception:
 
     def _realign(self, stamp: float) -> None:
         """A loop closure or a global BA moved the SLAM's past poses: the window's SLAM positions are
-        re-read at the corrected poses and the Sim(3) re-estimated at once (the thesis' alignment node
-        fitted the stale window for its next 5 s; in the room that put the pose estimate 0.8-1 m off
-        for a second after a loop)."""
+        re-read at the corrected poses and the Sim(3) re-estimated at once. Left stale, the window
+        mixes the map before and after the correction for its 5 s; in the room that put the pose
+        estimate 0.8-1 m off for a second after a loop."""
         stamps = self.align.pairs()[0]
         if not len(stamps):
             return
