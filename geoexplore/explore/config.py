@@ -95,14 +95,6 @@ class ExploreConfig:
         ladder rails give few points, and rays to the wall behind clear their voxels); 0 turns it off.
         4 by measurement in the room: 3 closed passages with stray points (coverage 75-80 % at 130 s),
         6 let the drone touch the ladder's top rung on seed 2.
-    landmark_near_obstacles : int
-        slam mode: a voxel hit in this many keyframe scans by points within ``landmark_near_range``
-        of the keyframe's camera also becomes such an obstacle; 0 turns it off. Near points are the
-        well-triangulated ones (0.4-1.0 % lie over 0.3 m from a surface at 1-2 m, 6-25 % beyond 3 m
-        in the room), and a thin rail is often seen only from close by, a second before the drone
-        reaches it.
-    landmark_near_range : float
-        Range of ``landmark_near_obstacles``, metres.
     keep_trajectory_every : int
         Keep every k-th step's poses in memory for the trajectory files (bounded memory).
     drone, follower, frontier, viewpoint, policy_config, slam, alignment : frozen configs
@@ -138,8 +130,6 @@ class ExploreConfig:
     oracle_travel_heading: bool = False
     oracle_opening_sweep: bool = False
     landmark_obstacles: int = 4
-    landmark_near_obstacles: int = 2
-    landmark_near_range: float = 2.0
     keep_trajectory_every: int = 1
     drone: object = None
     follower: object = None
@@ -159,14 +149,12 @@ class ExploreConfig:
             raise ExploreError(f"seed must be an integer >= 0, got {self.seed!r}")
         for name in ("max_time_s", "frame_rate_hz", "alignment_rate_hz",
                      "oracle_scan_rate_hz", "replan_period_s", "coverage_period_s", "stuck_after_s",
-                     "no_init_after_s", "init_speed", "scale_flight_m", "landmark_near_range"):
+                     "no_init_after_s", "init_speed", "scale_flight_m"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ExploreError(f"{name} must be a finite number > 0, got {v!r}")
-        for name in ("landmark_obstacles", "landmark_near_obstacles"):
-            v = getattr(self, name)
-            if not (isinstance(v, int) and not isinstance(v, bool) and v >= 0):
-                raise ExploreError(f"{name} must be an int >= 0, got {v!r}")
+        if not (isinstance(self.landmark_obstacles, int) and self.landmark_obstacles >= 0):
+            raise ExploreError(f"landmark_obstacles must be an int >= 0, got {self.landmark_obstacles!r}")
         for name in ("coverage_samples", "surface_samples", "keep_trajectory_every"):
             v = getattr(self, name)
             if isinstance(v, bool) or int(v) != v or v < 1:
@@ -217,5 +205,5 @@ class ExploreConfig:
                 "resolution", "max_range", "oracle_scan_rate_hz", "oracle_stride_px", "replan_period_s",
                 "coverage_period_s", "stuck_after_s", "no_init_after_s", "coverage_samples", "surface_samples",
                 "renderer", "init_speed", "scale_flight_m", "oracle_follower", "oracle_travel_heading",
-                "oracle_opening_sweep", "landmark_obstacles", "landmark_near_obstacles", "landmark_near_range")
+                "oracle_opening_sweep", "landmark_obstacles")
         return {k: getattr(self, k) for k in keys}

@@ -197,10 +197,8 @@ class Explorer:
         self._last_points = np.zeros((0, 3))
         self._v_body = np.zeros(3)  # navdata body velocity of the current step, m/s
         self._cmd_world = np.zeros(3)  # the last step's linear command in the estimate's frame, m/s
-        self._hit_scans: dict = {}  # slam mode: voxel key -> keyframe scans whose points hit it
-        self._near_scans: dict = {}  # the same for points within landmark_near_range of the keyframe
-        self._landmarks: list = []  # voxel keys that stay obstacles for the planner
-        self._landmark_set: set = set()
+        self._hit_scans: dict = {}  # slam mode: packed voxel key -> keyframe scans whose points hit it
+        self._landmarks: list = []  # voxel centres that stay obstacles for the planner
         self._est = start.copy() if self.slam is None else None
         self._last_est = start.copy()
         self._ever_aligned = False
@@ -255,33 +253,21 @@ class Explorer:
         self.points_dropped_nan += r.n_nan + scan.n_nan
         self.points_dropped_outside += r.n_outside + scan.n_outside
         self._last_points = np.asarray(scan.points)
-        if self.slam is not None and len(scan.points):
-            self._count_landmarks(np.asarray(scan.points), np.asarray(scan.origin))
+        if self.slam is not None and self.config.landmark_obstacles > 0 and len(scan.points):
+            self._count_landmarks(np.asarray(scan.points))
 
-    def _count_landmarks(self, points: np.ndarray, origin: np.ndarray | None = None) -> None:
-        """Count the keyframe scans that hit each voxel; those reaching ``landmark_obstacles`` become
-        obstacles, and so do those hit in ``landmark_near_obstacles`` scans from within
-        ``landmark_near_range`` of the scan's ``origin`` (3,) (world frame, metres; None: no near count).
+    def _count_landmarks(self, points: np.ndarray) -> None:
+        """Count the keyframe scans that hit each voxel; those reaching ``landmark_obstacles`` become obstacles.
 
         A map point seen by several keyframes is a surface the map may later lose to free rays
         that pass through a sparsely sampled thin structure; the planner keeps avoiding it.
         """
-        cfg = self.config
-        self._count_hits(points, cfg.landmark_obstacles, self._hit_scans)
-        if origin is not None and cfg.landmark_near_obstacles > 0:
-            near = np.linalg.norm(points - origin, axis=1) <= cfg.landmark_near_range
-            self._count_hits(points[near], cfg.landmark_near_obstacles, self._near_scans)
-
-    def _count_hits(self, points: np.ndarray, need: int, counts: dict) -> None:
-        """One more scan for each voxel the (n, 3) ``points`` hit; a voxel reaching ``need`` scans
-        becomes a landmark unless it already is one."""
-        if need <= 0 or not len(points):
-            return
-        for k in map(tuple, np.unique(self.map.keys_of(points), axis=0).tolist()):
-            n = counts.get(k, 0) + 1
-            counts[k] = n
-            if n == need and k not in self._landmark_set:
-                self._landmark_set.add(k)
+        keys = np.unique(self.map.keys_of(points), axis=0)
+        need = self.config.landmark_obstacles
+        for k in map(tuple, keys.tolist()):
+            n = self._hit_scans.get(k, 0) + 1
+            self._hit_scans[k] = n
+            if n == need:
                 self._landmarks.append(k)
 
     def _insert_free(self, origin, ends, bin_m: float = 0.25) -> list:

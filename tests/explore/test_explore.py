@@ -88,10 +88,6 @@ def test_config_is_validated():
         ExploreConfig(oracle_follower="fast")
     with pytest.raises(ExploreError, match="landmark_obstacles"):
         ExploreConfig(landmark_obstacles=-1)
-    with pytest.raises(ExploreError, match="landmark_near_obstacles"):
-        ExploreConfig(landmark_near_obstacles=True)
-    with pytest.raises(ExploreError, match="landmark_near_range"):
-        ExploreConfig(landmark_near_range=0.0)
 
 
 def test_oracle_flies_by_the_drone_limits_and_slam_by_the_slam_safe_ones(room):
@@ -159,38 +155,6 @@ def test_slam_landmarks_seen_by_enough_keyframe_scans_become_planner_obstacles()
     np.testing.assert_array_equal(ex.map.keys_of(obstacles), ex.map.keys_of(rail))
     ex._count_landmarks(rail)  # a fourth scan adds nothing new
     assert len(ex.snapshot(0.0, np.eye(4), False, TrackingStatus.OK).obstacles) == 2
-
-
-def test_slam_landmarks_seen_from_close_by_need_fewer_keyframe_scans():
-    from geoexplore.sim.world import load_world
-
-    ex = Explorer(ExploreConfig(world="room", mode="slam", max_time_s=1.0, landmark_obstacles=4,
-                                landmark_near_obstacles=2, landmark_near_range=2.0), world=load_world("room"))
-    rail_top = np.array([[3.19, 0.29, 2.85]])  # the ladder rail's top end, seen from 1.5 m
-    far = np.array([[3.5, -2.0, 1.0]])  # a point seen from 4.5 m, as often as the rail's
-    near_origin, far_origin = rail_top[0] - [1.5, 0.0, 0.0], far[0] - [4.5, 0.0, 0.0]
-    for k in range(2):
-        ex._count_landmarks(rail_top, near_origin)
-        ex._count_landmarks(far, far_origin)
-        obstacles = ex.snapshot(0.0, np.eye(4), False, TrackingStatus.OK).obstacles
-        assert len(obstacles) == k
-    np.testing.assert_array_equal(ex.map.keys_of(obstacles), ex.map.keys_of(rail_top))
-    for _ in range(2):  # the far point reaches the scan count of any range
-        ex._count_landmarks(far, far_origin)
-        ex._count_landmarks(rail_top, near_origin)  # counted by both rules, listed once
-    obstacles = ex.snapshot(0.0, np.eye(4), False, TrackingStatus.OK).obstacles
-    np.testing.assert_array_equal(ex.map.keys_of(obstacles), ex.map.keys_of(np.vstack([rail_top, far])))
-
-
-def test_slam_near_landmarks_off_keeps_the_scan_count_rule():
-    from geoexplore.sim.world import load_world
-
-    ex = Explorer(ExploreConfig(world="room", mode="slam", max_time_s=1.0, landmark_near_obstacles=0),
-                  world=load_world("room"))
-    p = np.array([[3.19, 0.29, 2.85]])
-    for _ in range(ex.config.landmark_obstacles - 1):
-        ex._count_landmarks(p, p[0] - [1.0, 0.0, 0.0])
-    assert len(ex.snapshot(0.0, np.eye(4), False, TrackingStatus.OK).obstacles) == 0
 
 
 def test_unknown_world_is_a_clear_error():
