@@ -386,7 +386,8 @@ class Slam:
         image : (h, w) uint8 or (h, w, 3) uint8
             Must match the camera's size.
         timestamp : float
-            Seconds.
+            Seconds, increasing from frame to frame (the motion model and the trajectory accessors
+            take the frames in time order).
         features : OrbFeatures, optional
             The image's features, already extracted with ``OrbExtractor(config.orb, camera)``
             (e.g. by :class:`~geoexplore.slam.prefetch.FeaturePrefetcher` on the other core).
@@ -752,7 +753,8 @@ class Slam:
 
     def recent_trajectory(self, since: float) -> Trajectory:
         """The current map's tracked frames stamped ``since`` (seconds) or later, at the keyframe poses
-        of now: after a loop closure or a global BA (``pose_corrections``) they are the corrected ones."""
+        of now: after a loop closure or a global BA (``pose_corrections``) they are the corrected ones.
+        Frames are taken to be tracked in time order, as :meth:`track` asks."""
         start = bisect.bisect_left(self._records, float(since), key=lambda r: r[0])
         return self._map_trajectory(self.map_id, start)
 
