@@ -175,7 +175,10 @@ class SlamPerception:
                 self._scale_init()
             if self._sim3 is not None or len(self._init_slam) < 50:
                 return
-        est = self.align.estimate()
+        self._publish(self.align.estimate())
+
+    def _publish(self, est) -> None:
+        """Keep the alignment stage's latest answer; a good estimate becomes the loop's Sim(3)."""
         self.last_alignment = est
         if est:
             self._sim3 = est.sim3
@@ -190,12 +193,9 @@ class SlamPerception:
         if not len(stamps):
             return
         tr = self.slam.recent_trajectory(float(stamps[0]) - self.align.config.max_gap)
-        est = self.align.on_map_changed(tr.timestamps, tr.poses_se3[:, :3, 3])
-        self.last_alignment = est
+        est = self.align.on_map_changed(tr.timestamps, tr.positions_xyz)
+        self._publish(est)
         self.n_realigned += 1
-        if est:
-            self._sim3 = est.sim3
-            self.alignment_log.append((est.stamp, est.s, est.residual_rmse))
         log.info("t=%.2f: SLAM corrected its poses; alignment re-estimated from %d pairs (%s)", stamp,
                  self.align.n_pairs, "ok" if est else est.reason)
 
