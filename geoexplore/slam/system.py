@@ -13,7 +13,6 @@ map's median depth 1.
 """
 
 import bisect
-import itertools
 import logging
 import time
 from dataclasses import dataclass, replace
@@ -761,7 +760,7 @@ class Slam:
     def _map_trajectory(self, mid: int, start: int = 0) -> Trajectory:
         """The tracked frames of map ``mid`` among the records from index ``start`` on."""
         ts, poses = [], []
-        for t, _state, map_id, ref_id, rel in itertools.islice(self._records, start, None):
+        for t, _state, map_id, ref_id, rel in self._records[start:]:
             if map_id != mid or rel is None:
                 continue
             T_ref = self._kf_pose_now(ref_id, map_id) if map_id == self.map_id else None
