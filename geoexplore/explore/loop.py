@@ -25,7 +25,7 @@ except wall-clock fields).
 import logging
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -125,6 +125,13 @@ class Explorer:
         fcfg = cfg.frontier or (FrontierConfig(max_cluster_extent=5.0) if large else FrontierConfig())
         vcfg = cfg.viewpoint or (ViewpointConfig(radii=(1.5, 3.0, 5.0), heights=(0.0, -1.0, 1.0),
                                                  max_range=min(self.max_range, 10.0)) if large else ViewpointConfig())
+        if cfg.viewpoint is None and cfg.mode == "slam":
+            # viewpoints the slam planner's body fits at: its radius grown by the path margin, plus half a
+            # voxel's diagonal, as the clearance is measured to voxel centres and the body to the voxels'
+            # boxes. With the layer's 0.4 m, 22 % of the viewpoints after a turn at the room's start were
+            # goals the slam planner refused
+            body = self.drone.config.body.radius + SLAM_PATH_MARGIN + 0.5 * math.sqrt(3) * self.map.resolution
+            vcfg = replace(vcfg, clearance=max(vcfg.clearance, body))
         self.frontiers = FrontierTracker(fcfg, vcfg, camera=self.camera, T_body_cam=T_BODY_CAM)
         fol = cfg.follower
         drone_limits = cfg.mode == "oracle" and cfg.oracle_follower == "drone"
@@ -215,6 +222,7 @@ class Explorer:
         self.n_replans = 0
         self.n_paths = 0
         self.n_plan_failures = 0
+        self.n_visits_forgotten = 0  # goal regions forgotten before a stuck end (FrontierPlanner.forget_visits)
         self.replan_wall_s: list = []
         self.scans = 0
         self.points_inserted = 0
@@ -616,8 +624,18 @@ class Explorer:
                 if self._fail_since is None:
                     self._fail_since = t
                 if t - self._fail_since >= self.config.stuck_after_s:
-                    self._finish("stuck", f"no frontier reachable for {self.config.stuck_after_s:g} s: "
-                                          f"{self._last_failure}")
+                    # goals reached often without clearing their frontier were set aside: try them again
+                    # before giving up (the run is the same as before up to here)
+                    forget = getattr(self.planner, "forget_visits", None)
+                    n = forget() if callable(forget) else 0
+                    if n:
+                        self.n_visits_forgotten += n
+                        self._fail_since = t
+                        log.info("t=%.2f s: no frontier reachable for %g s; %d visited goal regions forgotten",
+                                 t, self.config.stuck_after_s, n)
+                    else:
+                        self._finish("stuck", f"no frontier reachable for {self.config.stuck_after_s:g} s: "
+                                              f"{self._last_failure}")
         else:
             raise ExploreError(f"planner {getattr(self.planner, 'name', '?')!r} returned {type(res).__name__}; "
                                "expected a Path, a VelocityCommand or a PlanFailure")

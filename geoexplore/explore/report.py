@@ -132,6 +132,8 @@ def summarize(explorer) -> dict:
                          "surface_points": int(ex.coverage_eval.surface_points.shape[0])},
         "planning": {"replans": ex.n_replans, "paths": ex.n_paths, "failures": ex.n_plan_failures,
                      "frontiers_left": ex.frontiers.n_clusters,
+                     # goal regions set aside after max_visits, forgotten instead of ending stuck
+                     "visits_forgotten": ex.n_visits_forgotten,
                      # slam mode: steps of the unplanned square flown reversed / held by the move guard
                      "square_reversed_steps": getattr(ex.move_guard, "reversed_steps", 0),
                      "square_held_steps": getattr(ex.move_guard, "held_steps", 0)},

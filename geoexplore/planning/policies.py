@@ -36,7 +36,6 @@ when RRT* finds no path to a candidate, try the next one):
 from __future__ import annotations
 
 import dataclasses
-import itertools
 import logging
 import math
 from collections.abc import Callable
@@ -339,6 +338,22 @@ class FrontierPlanner:
         reached (goals reached ``max_visits`` times are not chosen again).
         """
         self._invalidated = True
+
+    def forget_visits(self) -> int:
+        """Forget the goal regions reached ``max_visits`` times, so that their viewpoints are candidates again.
+
+        The exploration loop calls it when no frontier has been reachable for ``stuck_after_s``, before it
+        ends the run as ``stuck``. In slam mode a viewpoint reached twice often still faces its frontier (the
+        sparse points clear little), and the excluded regions can take every candidate: room seed 15 of a
+        session 26 variant held 9 such regions and 2 of its 60 viewpoints at 60 s, and ended ``stuck`` at 14.6 %.
+
+        Returns
+        -------
+        int: the number of regions forgotten (0: none was excluded, and forgetting changes nothing).
+        """
+        n = sum(1 for _, count in self._visits if count >= self.config.max_visits)
+        self._visits = [v for v in self._visits if v[1] < self.config.max_visits]
+        return n
 
     def _check_reached(self, snapshot: PlannerSnapshot) -> None:
         """Count a visit when the drone is at the current goal, and drop an invalidated path."""
@@ -809,21 +824,31 @@ class GainPlanner(FrontierPlanner):
         return out
 
     def _choose_tour(self, snapshot: PlannerSnapshot, checker: CollisionChecker) -> PlanResult:
-        """The first reachable viewpoint along the tour (at most two per cluster, ``max_candidates`` RRT* runs)."""
+        """The first reachable viewpoint along the tour (at most two per cluster, ``max_candidates`` RRT* runs).
+
+        The tour is built over the viewpoints the planner's body fits at only. Skipped after the tour, refused
+        viewpoints left clusters out of it (those under ``min_gain_fraction`` of the best gain) that were
+        reachable, and the replan failed with every tour viewpoint refused (room, slam mode, seed 13 with
+        the near landmarks: 1 of 43 viewpoints in the tour, refused, on every replan for 30 s).
+        """
         self.current = None
         cands = self.candidates(snapshot)
         if len(cands) == 0:
             return PlanFailure("no frontier left" if not snapshot.frontiers else "no frontier viewpoint left")
+        fits = checker.are_states_valid(cands.position)
+        self._skipped = int(np.count_nonzero(~fits))
+        cands = cands.subset(fits)
+        if len(cands) == 0:
+            return PlanFailure("no reachable frontier: no viewpoint left" + self._skipped_note())
         clusters = self.tour(snapshot, cands)
         gain = cands.gain
         sizes = {int(f.id): f.size for f in snapshot.frontiers}
         tried, last = 0, None
         lead = self.lead_point(snapshot)
-        self._skipped = 0
         for k, rows in enumerate(clusters):
             if tried >= self.config.max_candidates:
                 break
-            for i in itertools.islice(self._fitting(checker, rows, lambda i: cands.position[i]), 2):
+            for i in rows[:2]:
                 if tried >= self.config.max_candidates:
                     break
                 tried += 1

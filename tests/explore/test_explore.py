@@ -157,6 +157,38 @@ def test_slam_landmarks_seen_by_enough_keyframe_scans_become_planner_obstacles()
     assert len(ex.snapshot(0.0, np.eye(4), False, TrackingStatus.OK).obstacles) == 2
 
 
+def _viewpoints_the_slam_planner_refuses(viewpoint=None):
+    """Fraction of the slam-mode viewpoints, after rendered scans turning at the room's start, where the
+    default slam planner's body (radius grown by the path margin) is invalid."""
+    from geoexplore.explore.oracle import OraclePerception
+    from geoexplore.geometry.transforms import T_BODY_CAM, yaw_matrix
+    from geoexplore.sim.world import load_world
+
+    ex = Explorer(ExploreConfig(world="room", mode="slam", max_time_s=1.0, viewpoint=viewpoint),
+                  world=load_world("room"))
+    oracle = OraclePerception(ex.camera, 8, 10.0, ex.max_range, 0)
+    T0 = ex.drone.T_world_body
+    for k, yaw in enumerate(np.radians([0.0, 60.0, 120.0, 180.0, 240.0, 300.0])):
+        T = T0.copy()
+        T[:3, :3] = yaw_matrix(yaw) @ T0[:3, :3]
+        T_cam = T @ T_BODY_CAM
+        ex._insert(oracle.scan(0.1 * k, ex.renderer.render(T_cam).depth, T_cam))
+    snap = ex.snapshot(1.0, T0, False, TrackingStatus.OK)
+    checker = ex.planner.bind(snap)
+    vps = [v.position for f in snap.frontiers for v in f.viewpoints]
+    assert len(vps) > 20
+    return float(np.mean(~checker.are_states_valid(np.array(vps))))
+
+
+def test_slam_viewpoints_leave_room_for_the_slam_planners_wider_body():
+    from geoexplore.mapping.viewpoints import ViewpointConfig
+
+    # the viewpoint layer's own 0.4 m clearance is narrower than the slam planner's 0.5 m body: 22 % of
+    # its viewpoints here were goals the planner refused
+    assert _viewpoints_the_slam_planner_refuses(ViewpointConfig()) > 0.1
+    assert _viewpoints_the_slam_planner_refuses() == 0.0
+
+
 def test_unknown_world_is_a_clear_error():
     with pytest.raises(SimError, match="unknown world 'atlantis'"):
         Explorer(ExploreConfig(world="atlantis", mode="oracle"))
@@ -239,6 +271,30 @@ def test_no_reachable_frontier_ends_stuck_with_a_report(tmp_path, room):
     assert "never finds a path" in rep.data["reason"]
     assert rep.data["sim_time_s"] < 2.5
     assert (tmp_path / "stuck" / "report.json").exists()
+
+
+class HopelessWithVisits(Hopeless):
+    """Never finds a path; holds ``regions`` goal regions set aside, which forget_visits hands back once."""
+
+    def __init__(self, regions):
+        self.regions, self.forgotten_at = regions, []
+
+    def forget_visits(self):
+        n, self.regions = self.regions, 0
+        if n:
+            self.forgotten_at.append(True)
+        return n
+
+
+def test_a_stuck_planner_forgets_its_visited_goals_once_before_the_run_ends_stuck(tmp_path, room):
+    cfg = ExploreConfig(world="room", mode="oracle", max_time_s=30.0, stuck_after_s=1.0)
+    planner = HopelessWithVisits(3)
+    rep = run_exploration(cfg, planner=planner, out_dir=tmp_path / "stuck", world=room)
+    assert rep.data["terminated"] == "stuck" and planner.forgotten_at == [True]
+    assert rep.data["planning"]["visits_forgotten"] == 3
+    assert 2.0 <= rep.data["sim_time_s"] < 3.5  # one more stuck_after_s after forgetting, then the end
+    plain = run_exploration(cfg, planner=Hopeless(), out_dir=tmp_path / "plain", world=room)
+    assert plain.data["planning"]["visits_forgotten"] == 0 and plain.data["sim_time_s"] < 2.5
 
 
 def test_ctrl_c_writes_the_report_so_far(tmp_path, room):

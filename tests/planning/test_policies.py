@@ -397,3 +397,29 @@ def test_goals_the_planners_body_does_not_fit_at_do_not_use_up_the_rrt_budget(ro
     assert planner.checker.is_path_valid(r.waypoints)
     failed = make_planner(policy, config).plan(snap(room_map, frontiers=walled))
     assert isinstance(failed, PlanFailure) and "7 viewpoints skipped" in failed.reason
+
+
+@pytest.mark.parametrize("policy, config", [("nearest", CFG), ("gain", CFG)], ids=["nearest", "gain-tour"])
+def test_forgotten_visits_make_their_goals_candidates_again(room_map, policy, config):
+    goal = frontier(1, [(1.5, 7.0, 3.0)])
+    planner = make_planner(policy, config)
+    for _ in range(config.max_visits):  # reached twice, its frontier still there: set aside
+        planner._note_visit(np.array([1.5, 7.0, 3.0]))
+    failed = planner.plan(snap(room_map, frontiers=(goal,)))
+    assert isinstance(failed, PlanFailure) and "no frontier viewpoint left" in failed.reason
+    assert planner.forget_visits() == 1 and planner.forget_visits() == 0
+    r = planner.plan(snap(room_map, frontiers=(goal,)))
+    assert isinstance(r, Path) and r.frontier_id == 1
+
+
+def test_the_tour_is_built_over_the_goals_the_planners_body_fits_at(room_map):
+    # the refused goal promises ten times the gain of the reachable one: left in the tour, it would push the
+    # reachable cluster under min_gain_fraction (0.3) of the best and out of the tour, and the replan would fail
+    tour_on_given_gains = dataclasses.replace(CFG, gain_model="cluster")
+    walled = frontier(1, [(3.95, 1.2, 1.0)], gains=[100])
+    reachable = frontier(2, [(1.5, 7.0, 3.0)], gains=[10])
+    planner = make_planner("gain", tour_on_given_gains)
+    r = planner.plan(snap(room_map, frontiers=(walled, reachable)))
+    assert isinstance(r, Path) and r.frontier_id == 2
+    failed = make_planner("gain", tour_on_given_gains).plan(snap(room_map, frontiers=(walled,)))
+    assert isinstance(failed, PlanFailure) and "1 viewpoints skipped" in failed.reason
