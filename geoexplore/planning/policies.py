@@ -588,9 +588,10 @@ class FrontierPlanner:
         """Lazily, in order, the ``items`` whose goal ``position(item)`` (3,) the planner's body fits at
         (``checker.is_state_valid``); the others are counted in ``self._skipped``.
 
-        The viewpoint layer keeps a viewpoint ``ViewpointConfig.clearance`` (0.4 m) from obstacles and
-        unknown space, but a body grown by ``path_margin`` is wider than that in slam mode (0.5 m), and
-        RRT* refuses such a goal before it samples anything. Counted against ``max_candidates``, the same
+        The viewpoint layer keeps a viewpoint ``ViewpointConfig.clearance`` from obstacles and unknown space
+        (0.4 m; in slam mode since session 26 the planner's 0.5 m body plus half a voxel's diagonal), but it
+        does not see the landmark obstacles, and the body may be grown by ``path_margin`` beyond it; RRT*
+        refuses such a goal before it samples anything. Counted against ``max_candidates``, the same
         few refused goals failed every replan while reachable ones waited further down the list (room,
         slam mode, seed 13: stuck at 12 % coverage after 43 s; seed 15: 40 s without a plan).
         """
@@ -829,15 +830,15 @@ class GainPlanner(FrontierPlanner):
         The tour is built over the viewpoints the planner's body fits at only. Skipped after the tour, refused
         viewpoints left clusters out of it (those under ``min_gain_fraction`` of the best gain) that were
         reachable, and the replan failed with every tour viewpoint refused (room, slam mode, seed 13 with
-        the near landmarks: 1 of 43 viewpoints in the tour, refused, on every replan for 30 s).
+        session 25's near landmarks: the tour held 1 of 43 viewpoints, refused, on every replan for 34 s).
         """
         self.current = None
         cands = self.candidates(snapshot)
         if len(cands) == 0:
             return PlanFailure("no frontier left" if not snapshot.frontiers else "no frontier viewpoint left")
-        fits = checker.are_states_valid(cands.position)
-        self._skipped = int(np.count_nonzero(~fits))
-        cands = cands.subset(fits)
+        self._skipped = 0
+        cands = cands.subset(np.fromiter(self._fitting(checker, range(len(cands)), lambda i: cands.position[i]),
+                                         dtype=np.int64))
         if len(cands) == 0:
             return PlanFailure("no reachable frontier: no viewpoint left" + self._skipped_note())
         clusters = self.tour(snapshot, cands)
